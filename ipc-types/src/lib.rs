@@ -1,0 +1,376 @@
+//! Keel's wire contract: the samples that cross process boundaries over iceoryx2 shared memory,
+//! the service names they travel on, and the robot description every process reads.
+//!
+//! Every sample is `#[repr(C)]`, fixed-size and [`ZeroCopySend`], so it can be written straight
+//! into shared memory without serialisation (reference §4). Joint arrays have a fixed capacity of
+//! [`MAX_JOINTS`] with an explicit count; index `i` always means joint `i` of the robot
+//! description, in file order. Every sample carries a [`Header`] with a sequence number and a
+//! `CLOCK_MONOTONIC` timestamp; a [`JointStateSample`] names the command sequence it answers.
+#![deny(missing_docs)]
+
+pub mod robot;
+pub mod services;
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Capacity of every per-joint array on the wire.
+pub const MAX_JOINTS: usize = 32;
+
+/// Sequence number and timestamp carried by every sample.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::Header")]
+#[repr(C)]
+pub struct Header {
+    /// Per-publisher sequence number, starting at 1 and incremented by one per sample.
+    pub seq: u64,
+    /// `CLOCK_MONOTONIC` time the sample was written, in nanoseconds.
+    pub stamp_ns: u64,
+}
+
+/// Reads `CLOCK_MONOTONIC` in nanoseconds. allocates: no, blocks: no.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into memory we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// One joint's MIT-mode command, in joint space (the hal applies direction and zero offset).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::JointCommand")]
+#[repr(C)]
+pub struct JointCommand {
+    /// Desired position, rad.
+    pub position_rad: f64,
+    /// Desired velocity, rad/s.
+    pub velocity_rad_s: f64,
+    /// Position gain, N·m/rad.
+    pub kp_nm_per_rad: f64,
+    /// Velocity gain, N·m·s/rad.
+    pub kd_nm_s_per_rad: f64,
+    /// Feed-forward torque, N·m.
+    pub torque_ff_nm: f64,
+}
+
+/// Joint commands for the whole robot, published by the controller once per tick.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("keel::JointCommandSample")]
+#[repr(C)]
+pub struct JointCommandSample {
+    /// Sequence and timestamp.
+    pub header: Header,
+    /// Sequence number of the joint-state sample this command was computed from (0: none).
+    pub state_seq: u64,
+    /// Number of valid entries in `joints`.
+    pub joint_count: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// Per-joint commands; entries at and beyond `joint_count` are ignored.
+    pub joints: [JointCommand; MAX_JOINTS],
+}
+
+impl Default for JointCommandSample {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            state_seq: 0,
+            joint_count: 0,
+            reserved: 0,
+            joints: [JointCommand::default(); MAX_JOINTS],
+        }
+    }
+}
+
+/// Freshness of one joint's reading in a [`JointStateSample`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum JointStatus {
+    /// The motor replied within this cycle's deadline.
+    Fresh = 0,
+    /// No reply this cycle; the values are the last good ones.
+    Stale = 1,
+    /// The driver reported a fault, or the joint never answered.
+    Fault = 2,
+}
+
+impl JointStatus {
+    /// Decodes the wire byte; unknown values read as [`JointStatus::Fault`].
+    pub fn from_u8(v: u8) -> Self {
+        match v {
+            0 => Self::Fresh,
+            1 => Self::Stale,
+            _ => Self::Fault,
+        }
+    }
+}
+
+/// One joint's measured state, in joint space.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::JointState")]
+#[repr(C)]
+pub struct JointState {
+    /// Position, rad.
+    pub position_rad: f64,
+    /// Velocity, rad/s.
+    pub velocity_rad_s: f64,
+    /// Measured torque, N·m.
+    pub torque_nm: f64,
+    /// [`JointStatus`] as a byte.
+    pub status: u8,
+    /// Reserved, zero.
+    pub reserved: [u8; 7],
+}
+
+impl JointState {
+    /// The joint's freshness.
+    pub fn status(&self) -> JointStatus {
+        JointStatus::from_u8(self.status)
+    }
+}
+
+/// Running counters of the hal, carried in every joint-state sample.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::HalCounters")]
+#[repr(C)]
+pub struct HalCounters {
+    /// CAN frames sent, all buses.
+    pub frames_tx: u64,
+    /// CAN frames received and accepted as replies, all buses.
+    pub frames_rx: u64,
+    /// Frames dropped as malformed (wrong length, id or content).
+    pub frames_malformed: u64,
+    /// Frames dropped as coming from an unknown CAN id.
+    pub frames_unknown: u64,
+    /// Joint replies missing at a cycle's deadline.
+    pub stale_replies: u64,
+    /// Times the command watchdog switched the joints to damping.
+    pub watchdog_trips: u64,
+    /// Hal cycles run.
+    pub cycles: u64,
+    /// Send attempts the bus refused (buffer full, interface down).
+    pub send_errors: u64,
+}
+
+/// Bit flags in [`JointStateSample::hal_flags`].
+pub mod hal_flags {
+    /// The watchdog is commanding damping because no fresh command arrived.
+    pub const DAMPING: u32 = 1;
+    /// At least one command value was clamped by a safety limit this cycle.
+    pub const LIMITED: u32 = 2;
+    /// The hal is shutting down.
+    pub const SHUTDOWN: u32 = 4;
+}
+
+/// Joint states for the whole robot, published by the hal once per cycle.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("keel::JointStateSample")]
+#[repr(C)]
+pub struct JointStateSample {
+    /// Sequence and timestamp.
+    pub header: Header,
+    /// Sequence number of the command sample this cycle sent (0: none, e.g. damping).
+    pub command_seq: u64,
+    /// Number of valid entries in `joints`.
+    pub joint_count: u32,
+    /// [`hal_flags`] bits.
+    pub hal_flags: u32,
+    /// Hal counters at the end of this cycle.
+    pub counters: HalCounters,
+    /// Per-joint states.
+    pub joints: [JointState; MAX_JOINTS],
+}
+
+impl Default for JointStateSample {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            command_seq: 0,
+            joint_count: 0,
+            hal_flags: 0,
+            counters: HalCounters::default(),
+            joints: [JointState::default(); MAX_JOINTS],
+        }
+    }
+}
+
+/// What the controller is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ControllerMode {
+    /// Waiting for the first complete joint state.
+    Starting = 0,
+    /// Balancing in double support.
+    Balancing = 1,
+    /// Joint data is stale: holding the last posture and reporting, not acting on old data.
+    Holding = 2,
+    /// The robot state is outside what the controller can handle (e.g. fallen).
+    Fault = 3,
+}
+
+impl ControllerMode {
+    /// Decodes the wire value; unknown values read as [`ControllerMode::Fault`].
+    pub fn from_u32(v: u32) -> Self {
+        match v {
+            0 => Self::Starting,
+            1 => Self::Balancing,
+            2 => Self::Holding,
+            _ => Self::Fault,
+        }
+    }
+}
+
+/// Per-tick controller telemetry.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::ControllerTelemetry")]
+#[repr(C)]
+pub struct ControllerTelemetry {
+    /// Sequence and timestamp.
+    pub header: Header,
+    /// Tick index since start.
+    pub tick: u64,
+    /// Wake-up latency of this tick (actual wake-up minus deadline), ns.
+    pub wakeup_latency_ns: u64,
+    /// Compute time of this tick (wake-up to command published), ns.
+    pub compute_ns: u64,
+    /// Ticks whose compute ran past the next deadline, since start.
+    pub overruns: u64,
+    /// Ticks the controller held because the joint state was stale, since start.
+    pub stale_ticks: u64,
+    /// Joint-state sequence this tick used.
+    pub state_seq: u64,
+    /// Estimated CoM relative to the support frame (midpoint of the stance ankles), m.
+    pub com_m: [f64; 2],
+    /// Estimated CoM velocity, m/s.
+    pub com_vel_m_s: [f64; 2],
+    /// Desired ZMP/CoP, m.
+    pub zmp_desired_m: [f64; 2],
+    /// ZMP estimated from the measured ankle torques, m.
+    pub zmp_estimated_m: [f64; 2],
+    /// Capture point ξ = c + ċ/ω, m.
+    pub capture_point_m: [f64; 2],
+    /// Signed distance of the estimated ZMP to the support polygon boundary, m (positive inside).
+    pub zmp_margin_m: f64,
+    /// [`ControllerMode`] as u32.
+    pub mode: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// Velocity command for the base: the `/cmd_vel` of this system.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::VelocityCommand")]
+#[repr(C)]
+pub struct VelocityCommand {
+    /// Sequence and timestamp.
+    pub header: Header,
+    /// Forward velocity, m/s.
+    pub vx_m_s: f64,
+    /// Lateral velocity, m/s.
+    pub vy_m_s: f64,
+    /// Yaw rate, rad/s.
+    pub yaw_rate_rad_s: f64,
+}
+
+/// Ground truth of one foot.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::FootTruth")]
+#[repr(C)]
+pub struct FootTruth {
+    /// Ankle position in the world, m.
+    pub ankle_m: [f64; 3],
+    /// Centre of pressure under this foot, m (ankle projection when unloaded).
+    pub cop_m: [f64; 2],
+    /// Normal force on this foot, N.
+    pub normal_force_n: f64,
+    /// 1 when in contact.
+    pub in_contact: u8,
+    /// Reserved, zero.
+    pub reserved: [u8; 7],
+}
+
+/// Plant ground truth, published by the simulator; the controller never reads it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::PlantTruth")]
+#[repr(C)]
+pub struct PlantTruth {
+    /// Sequence and timestamp.
+    pub header: Header,
+    /// Simulated time, s.
+    pub sim_time_s: f64,
+    /// Control periods simulated.
+    pub periods: u64,
+    /// CoM position in the world, m.
+    pub com_m: [f64; 3],
+    /// CoM velocity in the world, m/s.
+    pub com_vel_m_s: [f64; 2],
+    /// Total centre of pressure, m.
+    pub cop_m: [f64; 2],
+    /// External force applied this period, N.
+    pub external_force_n: [f64; 2],
+    /// Left (0) and right (1) foot.
+    pub feet: [FootTruth; 2],
+    /// 1 once the robot has fallen (it stays 1).
+    pub fell: u8,
+    /// Reserved, zero.
+    pub reserved: [u8; 7],
+    /// Simulated time of the fall, s (0 while standing).
+    pub fell_at_s: f64,
+    /// Command frames received, all joints.
+    pub command_frames: u64,
+    /// Periods in which every joint was commanded to damping (kp = 0, kd > 0, τ = 0).
+    pub damping_periods: u64,
+    /// Joints whose driver went limp on its own command timeout, this period.
+    pub limp_joints: u32,
+    /// Reserved, zero.
+    pub reserved2: u32,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, size_of};
+
+    // The layout is the contract between separately built processes: pin it.
+    #[test]
+    fn sample_sizes_and_alignments_are_pinned() {
+        assert_eq!((size_of::<Header>(), align_of::<Header>()), (16, 8));
+        assert_eq!((size_of::<JointCommand>(), align_of::<JointCommand>()), (40, 8));
+        assert_eq!(size_of::<JointCommandSample>(), 16 + 8 + 8 + 40 * MAX_JOINTS);
+        assert_eq!(align_of::<JointCommandSample>(), 8);
+        assert_eq!((size_of::<JointState>(), align_of::<JointState>()), (32, 8));
+        assert_eq!(size_of::<HalCounters>(), 64);
+        assert_eq!(size_of::<JointStateSample>(), 16 + 8 + 8 + 64 + 32 * MAX_JOINTS);
+        assert_eq!(align_of::<JointStateSample>(), 8);
+        assert_eq!(size_of::<ControllerTelemetry>(), 16 + 6 * 8 + 5 * 16 + 8 + 8);
+        assert_eq!(size_of::<VelocityCommand>(), 16 + 24);
+        assert_eq!(size_of::<FootTruth>(), 24 + 16 + 8 + 8);
+        assert_eq!(
+            size_of::<PlantTruth>(),
+            16 + 8 + 8 + 24 + 16 + 16 + 16 + 2 * 56 + 8 + 8 + 8 + 8 + 8
+        );
+        for a in [
+            align_of::<ControllerTelemetry>(),
+            align_of::<VelocityCommand>(),
+            align_of::<PlantTruth>(),
+            align_of::<FootTruth>(),
+        ] {
+            assert_eq!(a, 8);
+        }
+    }
+
+    #[test]
+    fn wire_enums_decode_unknown_values_as_fault() {
+        assert_eq!(JointStatus::from_u8(0), JointStatus::Fresh);
+        assert_eq!(JointStatus::from_u8(1), JointStatus::Stale);
+        assert_eq!(JointStatus::from_u8(9), JointStatus::Fault);
+        assert_eq!(ControllerMode::from_u32(1), ControllerMode::Balancing);
+        assert_eq!(ControllerMode::from_u32(77), ControllerMode::Fault);
+    }
+
+    #[test]
+    fn monotonic_clock_advances() {
+        let a = monotonic_ns();
+        let b = monotonic_ns();
+        assert!(a > 0 && b >= a);
+    }
+}

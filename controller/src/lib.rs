@@ -1,1 +1,1 @@
-//! placeholder
+//! Keel's controller: a fixed-rate LIPM balance loop.

@@ -1,1 +1,13 @@
-//! placeholder
+//! Keel's hardware abstraction layer: talks CAN to the joint motor drivers, enforces limits and
+//! watchdogs, and is the last line of safety between the controller and the motors.
+//!
+//! Layers, bottom up: [`frame`] (plain CAN frames), [`bus`] (one socket on one wire, SocketCAN or
+//! the shared-memory emulation), [`mit`] (the MIT-mode joint-driver codec, plain functions over
+//! frames), [`busload`] (worst-case wire time), [`config`] (the `[hal]` section), and the cycle
+//! that turns joint-command samples into frames and replies into joint-state samples.
+#![deny(missing_docs)]
+
+pub mod bus;
+pub mod busload;
+pub mod frame;
+pub mod mit;

@@ -1,0 +1,1 @@
+//! Bus load (being written).

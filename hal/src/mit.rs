@@ -1,0 +1,1 @@
+//! MIT-mode codec (being written).

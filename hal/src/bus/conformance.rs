@@ -1,0 +1,1 @@
+//! Bus conformance suite (being written).

@@ -3,11 +3,16 @@
 //!
 //! Layers, bottom up: [`frame`] (plain CAN frames), [`bus`] (one socket on one wire, SocketCAN or
 //! the shared-memory emulation), [`mit`] (the MIT-mode joint-driver codec, plain functions over
-//! frames), [`busload`] (worst-case wire time), [`config`] (the `[hal]` section), and the cycle
-//! that turns joint-command samples into frames and replies into joint-state samples.
+//! frames), [`busload`] (worst-case wire time), [`config`] (the `[hal]` section), [`safety`]
+//! (limits), [`cycle`] (commands in, frames out, replies in, states out) and [`run`] (the process
+//! loop).
 #![deny(missing_docs)]
 
 pub mod bus;
 pub mod busload;
+pub mod config;
+pub mod cycle;
 pub mod frame;
 pub mod mit;
+pub mod run;
+pub mod safety;

@@ -8,6 +8,7 @@
 //! `CLOCK_MONOTONIC` timestamp; a [`JointStateSample`] names the command sequence it answers.
 #![deny(missing_docs)]
 
+pub mod process;
 pub mod robot;
 pub mod services;
 

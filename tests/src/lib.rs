@@ -1,1 +1,117 @@
-//! Integration tests live in tests/tests.
+//! Helpers for Keel's integration tests, which run the real binaries: finding them, giving each
+//! run its own shared-memory instance, running `keel sim --json`, and serialising simulations so
+//! two simulated robots never compete for the machine's two cores.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::{AtomicU32, Ordering};
+
+/// Directory holding `keel`, `keel-plant`, `keel-hal` and `keel-controller` (the profile
+/// directory the test binary itself was built into). `scripts/test` builds them first.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let deps = exe.parent().expect("deps dir");
+    let dir = deps.parent().expect("profile dir").to_path_buf();
+    for b in ["keel", "keel-plant", "keel-hal", "keel-controller"] {
+        assert!(
+            dir.join(b).exists(),
+            "{} missing: build the binaries first (scripts/test does: cargo build --workspace --release --bins)",
+            dir.join(b).display()
+        );
+    }
+    dir
+}
+
+/// Path of one Keel binary.
+pub fn bin(name: &str) -> PathBuf {
+    bin_dir().join(name)
+}
+
+/// A shared-memory instance name unique to this test process and call.
+pub fn unique_instance(tag: &str) -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    let n = N.fetch_add(1, Ordering::Relaxed);
+    let tag: String = tag.chars().filter(|c| c.is_ascii_alphanumeric()).take(10).collect();
+    format!("t{}{}x{}", tag, std::process::id(), n)
+}
+
+/// Holds the machine-wide simulation lock while alive.
+pub struct SimLock {
+    _file: std::fs::File,
+}
+
+/// Takes the simulation lock (an exclusive `flock` on a file in the target directory), waiting
+/// for any other simulation test to finish first.
+pub fn sim_lock() -> SimLock {
+    use std::os::fd::AsRawFd;
+    let path = bin_dir().join("keel-sim-tests.lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .expect("lock file");
+    // SAFETY: flock on a descriptor we own.
+    let r = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX) };
+    assert_eq!(r, 0, "flock {}", path.display());
+    SimLock { _file: file }
+}
+
+/// A scenario file from `tests/scenarios/`.
+pub fn scenario(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios").join(name)
+}
+
+/// Writes a scenario text to a temp file and returns its path.
+pub fn scenario_text(tag: &str, text: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("keel-scenario-{}.toml", unique_instance(tag)));
+    std::fs::write(&p, text).expect("write scenario");
+    p
+}
+
+/// Output of one `keel sim --json` run.
+#[derive(Debug)]
+pub struct SimRun {
+    /// The JSON report.
+    pub report: serde_json::Value,
+    /// Wall time of the whole command, s.
+    pub wall_s: f64,
+    /// stderr of `keel`.
+    pub stderr: String,
+}
+
+impl SimRun {
+    /// A numeric field of the report (panics with the report when absent).
+    pub fn f64(&self, key: &str) -> f64 {
+        self.report[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("field `{key}` missing or not a number in {}", self.report))
+    }
+    /// A boolean field.
+    pub fn bool(&self, key: &str) -> bool {
+        self.report[key]
+            .as_bool()
+            .unwrap_or_else(|| panic!("field `{key}` missing or not a bool in {}", self.report))
+    }
+}
+
+/// Runs `keel sim --json` with `args` under the simulation lock; panics with the output when
+/// it fails.
+pub fn keel_sim(tag: &str, args: &[&str]) -> SimRun {
+    let _lock = sim_lock();
+    let instance = unique_instance(tag);
+    let t0 = std::time::Instant::now();
+    let out = Command::new(bin("keel"))
+        .arg("sim")
+        .args(args)
+        .args(["--json", "--instance", &instance])
+        .output()
+        .expect("run keel");
+    let wall_s = t0.elapsed().as_secs_f64();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "keel sim {args:?} failed ({}):\nstdout: {stdout}\nstderr: {stderr}", out.status);
+    let report: serde_json::Value = serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("keel sim printed no JSON ({e}):\n{stdout}\nstderr: {stderr}"));
+    SimRun { report, wall_s, stderr }
+}

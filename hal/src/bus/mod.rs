@@ -77,7 +77,9 @@ impl Backend {
     }
 }
 
-/// A bus of either back-end (static dispatch on the tick path).
+/// A bus of either back-end (static dispatch on the tick path). The size difference between the
+/// variants does not matter: a process holds a handful, created once.
+#[allow(clippy::large_enum_variant)]
 pub enum AnyBus {
     /// Shared-memory bus.
     Shm(shm::ShmBus),

@@ -1,0 +1,814 @@
+//! Balance controller tests against a LIPM plant written here: the CoP is the one the
+//! commanded ankle torques produce by the torque ↔ CoP relations, the joint angles are the
+//! inverse kinematics of the upright pelvis over fixed feet.
+
+use super::*;
+use crate::kinematics::LegGeometry;
+use ipc_types::robot::RobotConfig;
+
+const DT: f64 = 0.001;
+
+/// The plant: pelvis upright at (c, h) over feet fixed in the world; world = support frame.
+struct Plant {
+    robot: RobotConfig,
+    legs: LegGeometry,
+    ankles: [[f64; 2]; 2],
+    c: [f64; 2],
+    v: [f64; 2],
+    /// Torques the ankles produce (ideal torque tracking of the last command), by joint index.
+    tau: Vec<f64>,
+}
+
+impl Plant {
+    fn new(robot: RobotConfig) -> Self {
+        let legs = LegGeometry::new(&robot.geometry);
+        let w = robot.geometry.hip_width_m / 2.0;
+        let n = robot.joints.len();
+        Self {
+            robot,
+            legs,
+            ankles: [[0.0, w], [0.0, -w]],
+            c: [0.0, 0.0],
+            v: [0.0, 0.0],
+            tau: vec![0.0; n],
+        }
+    }
+
+    fn angles_at(&self, c: [f64; 2]) -> Vec<f64> {
+        let h = self.robot.geometry.com_height_m;
+        let mut q = vec![0.0; self.robot.joints.len()];
+        for leg in Leg::BOTH {
+            let [x, y] = self.ankles[leg as usize];
+            let sole = Vector3::new(x - c[0], y - c[1], -h);
+            let a = self.legs.inverse(leg, &sole, 0.0).unwrap();
+            for kind in JointKind::CHAIN {
+                q[self.robot.joint_index(leg, kind)] = a[kind as usize];
+            }
+        }
+        q
+    }
+
+    /// Joint positions and velocities of the current state.
+    fn joint_state(&self) -> (Vec<f64>, Vec<f64>) {
+        let q = self.angles_at(self.c);
+        let e = 1e-5;
+        let plus = self.angles_at([self.c[0] + e * self.v[0], self.c[1] + e * self.v[1]]);
+        let minus = self.angles_at([self.c[0] - e * self.v[0], self.c[1] - e * self.v[1]]);
+        let qd = plus
+            .iter()
+            .zip(&minus)
+            .map(|(p, m)| (p - m) / (2.0 * e))
+            .collect();
+        (q, qd)
+    }
+
+    fn loads(&self) -> [f64; 2] {
+        let g = &self.robot.geometry;
+        let (l, r) = (self.ankles[0], self.ankles[1]);
+        let d = [l[0] - r[0], l[1] - r[1]];
+        let t = (((self.c[0] - r[0]) * d[0] + (self.c[1] - r[1]) * d[1])
+            / (d[0] * d[0] + d[1] * d[1]))
+            .clamp(0.0, 1.0);
+        let w = g.mass_kg * g.gravity_m_s2;
+        [t * w, (1.0 - t) * w]
+    }
+
+    /// Per-foot CoP offsets from the ankle the commanded torques produce, m.
+    fn foot_cops(&self, cmd: &[JointCommand], q: &[f64]) -> [[f64; 2]; 2] {
+        let loads = self.loads();
+        Leg::BOTH.map(|leg| {
+            let n = loads[leg as usize];
+            if n <= 0.0 {
+                return [0.0, 0.0];
+            }
+            let tp = cmd[self.robot.joint_index(leg, JointKind::AnklePitch)].torque_ff_nm;
+            let tr = cmd[self.robot.joint_index(leg, JointKind::AnkleRoll)].torque_ff_nm;
+            let roll = q[self.robot.joint_index(leg, JointKind::AnkleRoll)];
+            [tp * roll.cos() / n, -tr / n]
+        })
+    }
+
+    /// Advances one period under the ankle torques of `cmd` and an external force (N); returns
+    /// the total CoP.
+    fn step(&mut self, cmd: &[JointCommand], q: &[f64], force: [f64; 2], dt: f64) -> [f64; 2] {
+        let g = &self.robot.geometry;
+        let loads = self.loads();
+        let d = self.foot_cops(cmd, q);
+        let total = loads[0] + loads[1];
+        let cop = [0, 1].map(|i| {
+            (loads[0] * (self.ankles[0][i] + d[0][i]) + loads[1] * (self.ankles[1][i] + d[1][i]))
+                / total
+        });
+        let w = g.omega();
+        let (ch, sh) = ((w * dt).cosh(), (w * dt).sinh());
+        for i in 0..2 {
+            // Exact solution under constant CoP and force: the force shifts the pivot.
+            let p = cop[i] - force[i] / (g.mass_kg * w * w);
+            let (c0, v0) = (self.c[i], self.v[i]);
+            self.c[i] = p + (c0 - p) * ch + v0 / w * sh;
+            self.v[i] = (c0 - p) * w * sh + v0 * ch;
+        }
+        for leg in Leg::BOTH {
+            for kind in [JointKind::AnklePitch, JointKind::AnkleRoll] {
+                let i = self.robot.joint_index(leg, kind);
+                self.tau[i] = cmd[i].torque_ff_nm;
+            }
+        }
+        cop
+    }
+}
+
+/// What a push run measured.
+#[derive(Debug)]
+struct Run {
+    /// Largest |c − rest| along the push axis, m.
+    peak_m: f64,
+    /// Largest excursion past rest on the side opposite the push, m.
+    overshoot_m: f64,
+    /// Largest |c − rest| (both axes) from 2 s after the push began, m.
+    late_error_m: f64,
+    /// Smallest distance of any foot's CoP to its sole edge, m (negative: outside).
+    min_sole_margin_m: f64,
+    /// Largest |estimated ZMP − CoP the plant produced on the previous period|, m.
+    zmp_estimate_error_m: f64,
+    /// Smallest ZMP margin reported.
+    min_zmp_margin_m: f64,
+    saturated_ticks: usize,
+}
+
+fn push_run(params: &BalanceParams, axis: usize, force_n: f64, duration_s: f64) -> Run {
+    let robot = RobotConfig::reference();
+    let mut ctl = BalanceController::new(&robot, params).unwrap();
+    let mut plant = Plant::new(robot.clone());
+    let rest = params.rest_offset_m;
+    plant.c = rest;
+    let bounds = Leg::BOTH.map(|leg| robot.geometry.sole.bounds(leg));
+    let mut cmd = vec![JointCommand::default(); robot.joints.len()];
+    let push_at = 0.5;
+    let mut run = Run {
+        peak_m: 0.0,
+        overshoot_m: 0.0,
+        late_error_m: 0.0,
+        min_sole_margin_m: f64::INFINITY,
+        zmp_estimate_error_m: 0.0,
+        min_zmp_margin_m: f64::INFINITY,
+        saturated_ticks: 0,
+    };
+    let sign = force_n.signum();
+    let mut last_cop: Option<[f64; 2]> = None;
+    for k in 0..5000 {
+        let t = k as f64 * DT;
+        let (q, qd) = plant.joint_state();
+        let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+        if let Some(cop) = last_cop {
+            // The plant's CoP of the previous period was made by the torques now measured; the
+            // loads moved with the CoM by one period only.
+            for i in 0..2 {
+                run.zmp_estimate_error_m = run
+                    .zmp_estimate_error_m
+                    .max((tel.zmp_estimated_m[i] - cop[i]).abs());
+            }
+        }
+        run.min_zmp_margin_m = run.min_zmp_margin_m.min(tel.zmp_margin_m);
+        run.saturated_ticks += tel.cop_saturated as usize;
+        let d = plant.foot_cops(&cmd, &q);
+        for leg in 0..2 {
+            let [x0, x1, y0, y1] = bounds[leg];
+            let [dx, dy] = d[leg];
+            run.min_sole_margin_m = run
+                .min_sole_margin_m
+                .min((dx - x0).min(x1 - dx).min(dy - y0).min(y1 - dy));
+        }
+        let mut force = [0.0; 2];
+        if t >= push_at && t < push_at + duration_s - 1e-9 {
+            force[axis] = force_n;
+        }
+        last_cop = Some(plant.step(&cmd, &q, force, DT));
+        let e = [plant.c[0] - rest[0], plant.c[1] - rest[1]];
+        run.peak_m = run.peak_m.max(e[axis].abs());
+        run.overshoot_m = run.overshoot_m.max(-sign * e[axis]);
+        if t + DT >= push_at + 2.0 {
+            run.late_error_m = run.late_error_m.max(e[0].hypot(e[1]));
+        }
+    }
+    run
+}
+
+fn reference_controller(params: &BalanceParams) -> (RobotConfig, BalanceController, Plant) {
+    let robot = RobotConfig::reference();
+    let ctl = BalanceController::new(&robot, params).unwrap();
+    let plant = Plant::new(robot.clone());
+    (robot, ctl, plant)
+}
+
+fn assert_recovered(r: &Run) {
+    assert!(r.peak_m > 0.002, "the push must move the CoM: {r:?}");
+    assert!(r.peak_m < 0.05, "excursion: {r:?}");
+    assert!(r.overshoot_m < 0.05, "overshoot: {r:?}");
+    assert!(
+        r.late_error_m < 0.01,
+        "not back within 1 cm 2 s after the push: {r:?}"
+    );
+}
+
+#[test]
+fn recovers_from_a_5_ns_push_forward_and_backward_within_two_seconds() {
+    // 50 N for 0.1 s on 70 kg (the seed checklist's push).
+    for f in [50.0, -50.0] {
+        let r = push_run(&BalanceParams::default(), 0, f, 0.1);
+        assert_recovered(&r);
+    }
+}
+
+#[test]
+fn recovers_from_a_5_ns_push_to_either_side_within_two_seconds() {
+    for f in [50.0, -50.0] {
+        let r = push_run(&BalanceParams::default(), 1, f, 0.1);
+        assert_recovered(&r);
+    }
+}
+
+#[test]
+fn recovers_with_the_joint_velocity_source_too() {
+    let params = BalanceParams {
+        velocity_source: VelocitySource::JointVelocities,
+        ..BalanceParams::default()
+    };
+    for axis in [0, 1] {
+        assert_recovered(&push_run(&params, axis, 50.0, 0.1));
+    }
+}
+
+#[test]
+fn holds_a_steady_20_n_push_within_3_cm() {
+    // The seed checklist: 20 N for 2 s, steady-state error < 3 cm. Measure at the push's end.
+    for axis in [0, 1] {
+        let r = push_run(&BalanceParams::default(), axis, 20.0, 2.0);
+        assert!(r.peak_m < 0.03, "axis {axis}: {r:?}");
+        // Statics: the CoP must lead the CoM by F/(m·ω²) = 2.3 cm; the LQR's position gain
+        // shares that between CoM error and CoP offset, so the error is well above zero.
+        assert!(r.peak_m > 0.003, "axis {axis}: {r:?}");
+    }
+}
+
+#[test]
+fn commanded_cop_stays_inside_both_soles_less_the_margin_under_a_saturating_push() {
+    let params = BalanceParams::default();
+    for (axis, f) in [(0, 150.0), (0, -120.0), (1, 120.0)] {
+        let r = push_run(&params, axis, f, 0.1);
+        assert!(
+            r.saturated_ticks > 0,
+            "the push must saturate the CoP: {r:?}"
+        );
+        assert!(
+            r.min_sole_margin_m >= params.cop_margin_m - 1e-9,
+            "axis {axis} {f} N: {r:?}"
+        );
+    }
+    // And during the ordinary push.
+    let r = push_run(&params, 1, 50.0, 0.1);
+    assert!(r.min_sole_margin_m >= params.cop_margin_m - 1e-9, "{r:?}");
+}
+
+#[test]
+fn estimated_zmp_is_the_cop_the_measured_torques_produced() {
+    // The plant's CoP of one period is estimated on the next tick from the torques it measured;
+    // only the load split moved in between (by one period of CoM motion).
+    for axis in [0, 1] {
+        let r = push_run(&BalanceParams::default(), axis, 50.0, 0.1);
+        assert!(r.zmp_estimate_error_m < 1e-4, "axis {axis}: {r:?}");
+        assert!(r.min_zmp_margin_m > 0.02, "axis {axis}: {r:?}");
+    }
+}
+
+#[test]
+fn estimated_zmp_equals_the_desired_one_when_the_torques_are_applied_exactly() {
+    let (_, mut ctl, mut plant) = reference_controller(&BalanceParams::default());
+    plant.c = [0.015, -0.02];
+    plant.v = [0.03, 0.02];
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    let first = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    let tau: Vec<f64> = cmd.iter().map(|c| c.torque_ff_nm).collect();
+    let second = ctl.tick(&q, &qd, &tau, DT, &mut cmd).unwrap();
+    for i in 0..2 {
+        assert!(
+            (second.zmp_estimated_m[i] - first.zmp_desired_m[i]).abs() < 1e-12,
+            "{first:?} / {second:?}"
+        );
+    }
+    // With zero torque the estimate is the load-split point itself.
+    assert!(
+        (first.zmp_estimated_m[1] - (-0.02)).abs() < 1e-9,
+        "{first:?}"
+    );
+}
+
+#[test]
+fn zmp_margin_at_rest_is_the_heel_distance() {
+    let (robot, mut ctl, plant) = reference_controller(&BalanceParams::default());
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    // ZMP at the ankle midpoint; the nearest polygon edge is the heel line.
+    assert!(
+        tel.zmp_estimated_m[0].abs() < 1e-12 && tel.zmp_estimated_m[1].abs() < 1e-12,
+        "{tel:?}"
+    );
+    assert!(
+        (tel.zmp_margin_m - robot.geometry.sole.back_m).abs() < 1e-9,
+        "{tel:?}"
+    );
+    assert!((tel.load_left - 0.5).abs() < 1e-12);
+    assert!((tel.com_height_m - robot.geometry.com_height_m).abs() < 1e-9);
+    assert!(tel.zmp_desired_m.iter().all(|p| p.abs() < 1e-12), "{tel:?}");
+    assert!(!tel.cop_saturated);
+}
+
+#[test]
+fn rest_offset_moves_the_equilibrium_of_com_and_zmp() {
+    let params = BalanceParams {
+        rest_offset_m: [0.03, 0.02],
+        ..BalanceParams::default()
+    };
+    let (_, mut ctl, mut plant) = reference_controller(&params);
+    let mut cmd = vec![JointCommand::default(); 12];
+    let mut tel = BalanceTelemetry::default();
+    for _ in 0..2000 {
+        let (q, qd) = plant.joint_state();
+        tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+        plant.step(&cmd, &q, [0.0; 2], DT);
+    }
+    for i in 0..2 {
+        assert!(
+            (plant.c[i] - params.rest_offset_m[i]).abs() < 1e-3,
+            "{:?}",
+            plant.c
+        );
+        assert!(
+            (tel.zmp_desired_m[i] - params.rest_offset_m[i]).abs() < 1e-3,
+            "{tel:?}"
+        );
+    }
+}
+
+#[test]
+fn stance_joints_hold_the_rest_posture_and_ankles_are_pure_torque() {
+    let params = BalanceParams::default();
+    let (robot, mut ctl, mut plant) = reference_controller(&params);
+    let rest_q = plant.angles_at([0.0, 0.0]);
+    // Off rest: the PD targets stay at the rest posture rather than following the CoM.
+    plant.c = [0.02, -0.01];
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    for leg in Leg::BOTH {
+        for kind in JointKind::CHAIN {
+            let i = robot.joint_index(leg, kind);
+            let c = cmd[i];
+            match params.stance_gains.of(kind) {
+                Some(g) => {
+                    assert!(
+                        (c.position_rad - rest_q[i]).abs() < 1e-9,
+                        "{leg:?} {kind:?}: {c:?} vs {}",
+                        rest_q[i]
+                    );
+                    assert!(
+                        (c.position_rad - q[i]).abs() > 1e-4 || kind == JointKind::HipYaw,
+                        "{leg:?} {kind:?} follows q"
+                    );
+                    assert_eq!(
+                        (c.kp_nm_per_rad, c.kd_nm_s_per_rad),
+                        (g.kp_nm_per_rad, g.kd_nm_s_per_rad)
+                    );
+                    assert_eq!((c.velocity_rad_s, c.torque_ff_nm), (0.0, 0.0));
+                }
+                None => {
+                    assert_eq!(
+                        (c.kp_nm_per_rad, c.kd_nm_s_per_rad),
+                        (0.0, 0.0),
+                        "{leg:?} {kind:?}"
+                    );
+                }
+            }
+        }
+        assert_eq!(
+            cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad,
+            0.0
+        );
+    }
+    // At rest the rest posture is the measured one: the legs are commanded where they are.
+    plant.c = [0.0, 0.0];
+    let (q, qd) = plant.joint_state();
+    ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    for i in 0..12 {
+        assert!((cmd[i].position_rad - q[i]).abs() < 1e-9, "joint {i}");
+    }
+}
+
+#[test]
+fn ankle_torques_realise_the_shared_cop_offset_scaled_by_each_load() {
+    let (robot, mut ctl, mut plant) = reference_controller(&BalanceParams::default());
+    plant.c = [0.01, 0.03];
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    let g = &robot.geometry;
+    // t = (c − a_R)·(a_L − a_R)/|a_L − a_R|² = (0.03 + 0.1)/0.2.
+    let t = 0.13 / 0.2;
+    assert!((tel.load_left - t).abs() < 1e-9, "{tel:?}");
+    let split = [0.0, 0.03];
+    let delta = [
+        tel.zmp_desired_m[0] - split[0],
+        tel.zmp_desired_m[1] - split[1],
+    ];
+    for (leg, n) in [(Leg::Left, t), (Leg::Right, 1.0 - t)] {
+        let n = n * g.mass_kg * g.gravity_m_s2;
+        let roll = q[robot.joint_index(leg, JointKind::AnkleRoll)];
+        let tp = cmd[robot.joint_index(leg, JointKind::AnklePitch)].torque_ff_nm;
+        let tr = cmd[robot.joint_index(leg, JointKind::AnkleRoll)].torque_ff_nm;
+        assert!((tp - n * delta[0] / roll.cos()).abs() < 1e-9, "{leg:?}");
+        assert!((tr + n * delta[1]).abs() < 1e-9, "{leg:?}");
+    }
+    // CoM ahead and to the left of rest: the CoP goes further ahead and left to push it back.
+    assert!(delta[0] > 0.0 && delta[1] > 0.0, "{delta:?}");
+}
+
+#[test]
+fn torque_cop_relations_are_inverse_and_match_hand_values() {
+    let n = 70.0 * 9.81 / 2.0;
+    let (tp, tr) = ankle_torques_for_cop([0.05, -0.02], n, 0.1);
+    assert!((tp - n * 0.05 / 0.1f64.cos()).abs() < 1e-12);
+    assert!((tr - n * 0.02).abs() < 1e-12);
+    let back = loaded_cop_offset(tp, tr, 0.1);
+    assert!((back[0] / n - 0.05).abs() < 1e-15 && (back[1] / n + 0.02).abs() < 1e-15);
+}
+
+#[test]
+fn load_split_projects_the_com_onto_the_ankle_segment() {
+    let (l, r) = ([0.0, 0.1], [0.0, -0.1]);
+    assert_eq!(load_split([0.0, 0.1], l, r), 1.0);
+    assert_eq!(load_split([0.3, -0.1], l, r), 0.0);
+    assert!((load_split([0.05, 0.0], l, r) - 0.5).abs() < 1e-15);
+    assert!((load_split([0.0, 0.05], l, r) - 0.75).abs() < 1e-15);
+    assert_eq!(load_split([0.0, 0.5], l, r), 1.0);
+    assert_eq!(load_split([0.0, -0.5], l, r), 0.0);
+    // Staggered feet: projection along the segment.
+    assert!((load_split([0.1, 0.0], [0.1, 0.1], [-0.1, -0.1]) - 0.75).abs() < 1e-15);
+    assert_eq!(load_split([0.0, 0.0], [0.0, 0.0], [0.0, 0.0]), 0.5);
+}
+
+#[test]
+fn tick_rejects_short_slices_bad_periods_and_non_finite_readings_without_writing() {
+    let (robot, mut ctl, plant) = reference_controller(&BalanceParams::default());
+    let (q, qd) = plant.joint_state();
+    let tau = plant.tau.clone();
+    let sentinel = JointCommand {
+        position_rad: 9.0,
+        ..JointCommand::default()
+    };
+    let mut cmd = vec![sentinel; 12];
+    assert!(matches!(
+        ctl.tick(&q[..11], &qd, &tau, DT, &mut cmd),
+        Err(TickError::TooFewJoints {
+            what: "positions",
+            given: 11,
+            expected: 12
+        })
+    ));
+    assert!(matches!(
+        ctl.tick(&q, &qd, &tau, DT, &mut cmd[..3]),
+        Err(TickError::TooFewJoints {
+            what: "commands",
+            ..
+        })
+    ));
+    for dt in [0.0, -0.001, f64::NAN, f64::INFINITY] {
+        assert!(matches!(
+            ctl.tick(&q, &qd, &tau, dt, &mut cmd),
+            Err(TickError::BadPeriod { .. })
+        ));
+    }
+    let mut bad = tau.clone();
+    let ankle = robot.joint_index(Leg::Right, JointKind::AnklePitch);
+    bad[ankle] = f64::NAN;
+    assert_eq!(
+        ctl.tick(&q, &qd, &bad, DT, &mut cmd),
+        Err(TickError::NonFinite {
+            joint: ankle,
+            what: "torque"
+        })
+    );
+    let mut bad_q = q.clone();
+    bad_q[0] = f64::INFINITY;
+    assert!(matches!(
+        ctl.tick(&bad_q, &qd, &tau, DT, &mut cmd),
+        Err(TickError::Stance(_))
+    ));
+    assert!(cmd.iter().all(|c| *c == sentinel));
+    // Feet too far apart for the legs: no rest posture.
+    let mut q_wide = vec![0.0; 12];
+    // Build a posture the plant's IK cannot: legs straight out sideways at full length.
+    for leg in Leg::BOTH {
+        q_wide[robot.joint_index(leg, JointKind::HipRoll)] = leg.side() * 0.5;
+        q_wide[robot.joint_index(leg, JointKind::AnkleRoll)] = -leg.side() * 0.5;
+    }
+    assert!(matches!(
+        ctl.tick(&q_wide, &qd, &tau, DT, &mut cmd),
+        Err(TickError::RestPostureUnreachable { .. })
+    ));
+}
+
+#[test]
+fn tick_sample_reads_the_hal_sample_like_tick() {
+    let (_, mut a, mut plant) = reference_controller(&BalanceParams::default());
+    let mut b = a.clone();
+    plant.c = [0.01, -0.005];
+    plant.v = [0.02, 0.01];
+    let (q, qd) = plant.joint_state();
+    let tau: Vec<f64> = (0..12).map(|i| 0.5 * i as f64).collect();
+    let mut sample = JointStateSample {
+        joint_count: 12,
+        ..JointStateSample::default()
+    };
+    for i in 0..12 {
+        sample.joints[i].position_rad = q[i];
+        sample.joints[i].velocity_rad_s = qd[i];
+        sample.joints[i].torque_nm = tau[i];
+    }
+    let mut ca = [JointCommand::default(); MAX_JOINTS];
+    let mut cb = [JointCommand::default(); MAX_JOINTS];
+    for _ in 0..3 {
+        let ta = a.tick(&q, &qd, &tau, DT, &mut ca).unwrap();
+        let tb = b.tick_sample(&sample, DT, &mut cb).unwrap();
+        assert_eq!(ta, tb);
+        assert_eq!(ca, cb);
+    }
+    sample.joint_count = 6;
+    assert!(matches!(
+        b.tick_sample(&sample, DT, &mut cb),
+        Err(TickError::TooFewJoints { given: 6, .. })
+    ));
+}
+
+#[test]
+fn joint_velocity_source_reads_the_com_velocity_without_lag() {
+    let params = BalanceParams {
+        velocity_source: VelocitySource::JointVelocities,
+        ..BalanceParams::default()
+    };
+    let (_, mut ctl, mut plant) = reference_controller(&params);
+    plant.c = [0.01, 0.02];
+    plant.v = [0.05, -0.03];
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    for i in 0..2 {
+        assert!((tel.com_vel_m_s[i] - plant.v[i]).abs() < 1e-7, "{tel:?}");
+    }
+    // The filter source starts from rest instead.
+    let (_, mut filtered, _) = reference_controller(&BalanceParams::default());
+    assert_eq!(
+        filtered
+            .tick(&q, &qd, &plant.tau, DT, &mut cmd)
+            .unwrap()
+            .com_vel_m_s,
+        [0.0, 0.0]
+    );
+}
+
+#[test]
+fn capture_point_is_the_com_plus_velocity_over_omega() {
+    let params = BalanceParams {
+        velocity_source: VelocitySource::JointVelocities,
+        ..BalanceParams::default()
+    };
+    let (robot, mut ctl, mut plant) = reference_controller(&params);
+    plant.c = [0.01, 0.0];
+    plant.v = [0.35, 0.0];
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    let w = robot.geometry.omega();
+    assert!(
+        (tel.capture_point_m[0] - (0.01 + 0.35 / w)).abs() < 1e-6,
+        "{tel:?}"
+    );
+    // ξ ≈ 0.11 m lies 0.03 m short of the toe line at 0.14 m.
+    assert!(
+        (tel.capture_point_margin_m - (0.14 - 0.01 - 0.35 / w)).abs() < 1e-6,
+        "{tel:?}"
+    );
+}
+
+#[test]
+fn telemetry_fills_the_wire_fields() {
+    let t = BalanceTelemetry {
+        com_m: [1.0, 2.0],
+        com_vel_m_s: [3.0, 4.0],
+        com_height_m: 0.8,
+        zmp_desired_m: [5.0, 6.0],
+        zmp_estimated_m: [7.0, 8.0],
+        capture_point_m: [9.0, 10.0],
+        zmp_margin_m: 11.0,
+        capture_point_margin_m: 12.0,
+        load_left: 0.5,
+        cop_saturated: true,
+    };
+    let mut w = ControllerTelemetry {
+        tick: 42,
+        ..ControllerTelemetry::default()
+    };
+    t.write_to(&mut w);
+    assert_eq!(
+        (
+            w.com_m,
+            w.com_vel_m_s,
+            w.zmp_desired_m,
+            w.zmp_estimated_m,
+            w.capture_point_m,
+            w.zmp_margin_m
+        ),
+        (
+            [1.0, 2.0],
+            [3.0, 4.0],
+            [5.0, 6.0],
+            [7.0, 8.0],
+            [9.0, 10.0],
+            11.0
+        )
+    );
+    assert_eq!(w.tick, 42);
+}
+
+fn with_controller(section: &str) -> Result<BalanceParams, ConfigError> {
+    let text = ipc_types::robot::REFERENCE_ROBOT_TOML.replacen(
+        "[controller]\nrate_hz = 1000.0",
+        section,
+        1,
+    );
+    assert_ne!(
+        text,
+        ipc_types::robot::REFERENCE_ROBOT_TOML,
+        "fixture must replace the section"
+    );
+    BalanceParams::from_robot(&RobotConfig::from_toml(&text, "test.toml").unwrap())
+}
+
+#[test]
+fn params_default_to_the_documented_values() {
+    let p = BalanceParams::from_robot(&RobotConfig::reference()).unwrap();
+    assert_eq!(p, BalanceParams::default());
+    assert_eq!(
+        (p.rate_hz, p.stale_ticks, p.cop_margin_m),
+        (1000.0, 3, 0.02)
+    );
+    assert_eq!(
+        (p.q_position, p.q_velocity, p.r_zmp, p.velocity_cutoff_hz),
+        (100.0, 1.0, 10.0, 15.0)
+    );
+    assert_eq!(p.velocity_source, VelocitySource::Filter);
+    assert_eq!(
+        with_controller("[controller]").unwrap(),
+        BalanceParams::default()
+    );
+}
+
+#[test]
+fn params_parse_every_field() {
+    let p = with_controller(
+        "[controller]\nrate_hz = 500.0\nq_position = 50.0\nq_velocity = 2.0\nr_zmp = 20.0\nstale_ticks = 5\n\
+         velocity_cutoff_hz = 10.0\nvelocity_source = \"joint_velocities\"\ncop_margin_m = 0.01\n\
+         rest_offset_m = [0.02, -0.01]\n[controller.stance_gains.knee]\nkp_nm_per_rad = 300.0\nkd_nm_s_per_rad = 2.0",
+    )
+    .unwrap();
+    assert_eq!(p.rate_hz, 500.0);
+    assert_eq!((p.q_position, p.q_velocity, p.r_zmp), (50.0, 2.0, 20.0));
+    assert_eq!(
+        (p.stale_ticks, p.velocity_cutoff_hz, p.cop_margin_m),
+        (5, 10.0, 0.01)
+    );
+    assert_eq!(p.velocity_source, VelocitySource::JointVelocities);
+    assert_eq!(p.rest_offset_m, [0.02, -0.01]);
+    assert_eq!(
+        p.stance_gains.knee,
+        PdGains {
+            kp_nm_per_rad: 300.0,
+            kd_nm_s_per_rad: 2.0
+        }
+    );
+    assert_eq!(p.stance_gains.hip_pitch, StanceGains::default().hip_pitch);
+}
+
+#[test]
+fn params_errors_name_the_field() {
+    let cases = [
+        (
+            "[controller]\nrate_hz = 1000.0\nq_positon = 1.0",
+            "controller",
+            "q_positon",
+        ),
+        (
+            "[controller]\nq_position = \"stiff\"",
+            "controller.q_position",
+            "",
+        ),
+        (
+            "[controller]\nrate_hz = 0.0",
+            "controller.rate_hz",
+            "positive",
+        ),
+        ("[controller]\nr_zmp = -1.0", "controller.r_zmp", "positive"),
+        (
+            "[controller]\nq_position = 0.0",
+            "controller.q_position",
+            "drifts",
+        ),
+        (
+            "[controller]\nq_velocity = -1.0",
+            "controller.q_velocity",
+            "≥ 0",
+        ),
+        (
+            "[controller]\nstale_ticks = 0",
+            "controller.stale_ticks",
+            "≥ 1",
+        ),
+        (
+            "[controller]\nvelocity_cutoff_hz = 600.0",
+            "controller.velocity_cutoff_hz",
+            "half",
+        ),
+        (
+            "[controller]\ncop_margin_m = 0.05",
+            "controller.cop_margin_m",
+            "narrowest",
+        ),
+        (
+            "[controller]\nrest_offset_m = [0.2, 0.0]",
+            "controller.rest_offset_m",
+            "x must",
+        ),
+        (
+            "[controller]\nrest_offset_m = [0.0, 0.1]",
+            "controller.rest_offset_m",
+            "between the ankles",
+        ),
+        (
+            "[controller]\nvelocity_source = \"guess\"",
+            "controller.velocity_source",
+            "",
+        ),
+        (
+            "[controller]\n[controller.stance_gains.knee]\nkp_nm_per_rad = 600.0\nkd_nm_s_per_rad = 1.0",
+            "controller.stance_gains.knee.kp_nm_per_rad",
+            "AK80-64",
+        ),
+        (
+            "[controller]\n[controller.stance_gains.hip_roll]\nkp_nm_per_rad = 100.0\nkd_nm_s_per_rad = 6.0",
+            "controller.stance_gains.hip_roll.kd_nm_s_per_rad",
+            "left_hip_roll",
+        ),
+        (
+            "[controller]\n[controller.stance_gains.knee]\nkp_nm_per_rad = 100.0",
+            "controller.stance_gains.knee",
+            "kd_nm_s_per_rad",
+        ),
+        (
+            "[controller]\n[controller.stance_gains.ankle_pitch]\nkp_nm_per_rad = 1.0\nkd_nm_s_per_rad = 1.0",
+            "controller.stance_gains",
+            "ankle_pitch",
+        ),
+    ];
+    for (section, field, message) in cases {
+        let e = with_controller(section).unwrap_err();
+        assert!(e.field.starts_with(field), "{section}: {e}");
+        assert!(e.message.contains(message), "{section}: {e}");
+        assert_eq!(e.origin, "test.toml");
+    }
+}
+
+#[test]
+fn controller_gain_is_the_lqr_of_the_exact_lipm_and_stabilises_it() {
+    let robot = RobotConfig::reference();
+    let params = BalanceParams::default();
+    let ctl = BalanceController::new(&robot, &params).unwrap();
+    let lipm = Lipm::new(0.8, 9.81, 0.001).unwrap();
+    let lqr = dlqr(
+        &lipm.a,
+        &lipm.b,
+        &Matrix2::new(100.0, 0.0, 0.0, 1.0),
+        &Matrix1::new(10.0),
+    )
+    .unwrap();
+    assert_eq!(ctl.lqr().k, lqr.k);
+    let k = ctl.gain();
+    // p = p_rest − K·x with B's negative sign: the CoP moves with the CoM error, by more than it.
+    assert!(k[0] < -1.0 && k[1] < 0.0, "{k:?}");
+    let closed = lipm.a - lipm.b * lqr.k;
+    assert!(closed.complex_eigenvalues().iter().all(|e| e.norm() < 1.0));
+    let reach = ctl.reachable_offset_m();
+    for (got, want) in reach.iter().zip([-0.06, 0.12, -0.03, 0.03]) {
+        assert!((got - want).abs() < 1e-12, "{reach:?}");
+    }
+}

@@ -1,0 +1,212 @@
+//! The controller process: a fixed-rate loop on absolute `CLOCK_MONOTONIC` deadlines (or, in
+//! lockstep, one tick per joint-state sample), publishing joint commands and telemetry every tick.
+//!
+//! Per tick it records wake-up latency and compute time and counts overruns. A joint state that
+//! stops arriving or reports stale joints makes the loop hold its last command and report, rather
+//! than act on old data; the hal's watchdog takes over if the controller itself goes silent.
+
+use crate::balance::{BalanceController, BalanceParams};
+use ipc_types::services as svc;
+use ipc_types::{
+    ControllerMode, ControllerTelemetry, Header, JointCommandSample, JointStateSample, JointStatus,
+    MAX_JOINTS, process,
+};
+use ipc_types::robot::RobotConfig;
+
+/// Pacing of the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clock {
+    /// Absolute wall-clock deadlines at the configured rate.
+    RealTime,
+    /// One tick per new joint-state sample (the plant paces the loop).
+    Lockstep,
+}
+
+/// Process options.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Shared-memory instance.
+    pub instance: String,
+    /// Pacing.
+    pub clock: Clock,
+}
+
+/// Error of [`run`].
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Config.
+    #[error(transparent)]
+    Config(#[from] ipc_types::robot::ConfigError),
+    /// iceoryx2.
+    #[error(transparent)]
+    Ipc(#[from] svc::IpcError),
+}
+
+/// The per-tick part of the loop that does not touch IPC: freshness bookkeeping, the balance
+/// controller, and the command and telemetry samples. Kept separate so that a test can run
+/// it under a counting allocator.
+pub struct Tick {
+    ctrl: BalanceController,
+    joint_count: usize,
+    stale_limit: u32,
+    period_s: f64,
+    last_state_seq: u64,
+    ticks_since_state: u32,
+    started: bool,
+    command: JointCommandSample,
+    telemetry: ControllerTelemetry,
+    q: [f64; MAX_JOINTS],
+    qd: [f64; MAX_JOINTS],
+    tau: [f64; MAX_JOINTS],
+}
+
+impl Tick {
+    /// Builds the tick for `robot` with `params`.
+    pub fn new(robot: &RobotConfig, params: &BalanceParams) -> Self {
+        let n = robot.joints.len();
+        Self {
+            ctrl: BalanceController::new(robot, params),
+            joint_count: n,
+            stale_limit: params.stale_ticks,
+            period_s: 1.0 / params.rate_hz,
+            last_state_seq: 0,
+            ticks_since_state: 0,
+            started: false,
+            command: JointCommandSample {
+                joint_count: n as u32,
+                ..Default::default()
+            },
+            telemetry: ControllerTelemetry::default(),
+            q: [0.0; MAX_JOINTS],
+            qd: [0.0; MAX_JOINTS],
+            tau: [0.0; MAX_JOINTS],
+        }
+    }
+
+    /// One tick on the newest joint state (if any arrived). Returns whether a command should be
+    /// published (not before the first complete state). allocates: no, blocks: no.
+    pub fn step(&mut self, state: Option<&JointStateSample>) -> bool {
+        let n = self.joint_count;
+        let fresh = match state {
+            Some(s) if s.header.seq != self.last_state_seq && s.joint_count as usize == n => {
+                self.last_state_seq = s.header.seq;
+                self.ticks_since_state = 0;
+                let all_fresh = s.joints[..n].iter().all(|j| j.status() == JointStatus::Fresh);
+                if all_fresh {
+                    for i in 0..n {
+                        self.q[i] = s.joints[i].position_rad;
+                        self.qd[i] = s.joints[i].velocity_rad_s;
+                        self.tau[i] = s.joints[i].torque_nm;
+                    }
+                }
+                all_fresh
+            }
+            _ => {
+                self.ticks_since_state = self.ticks_since_state.saturating_add(1);
+                false
+            }
+        };
+        self.telemetry.tick += 1;
+        self.telemetry.state_seq = self.last_state_seq;
+        if fresh {
+            self.started = true;
+            let t = self.ctrl.tick(&self.q[..n], &self.qd[..n], &self.tau[..n], self.period_s, &mut self.command.joints[..n]);
+            self.telemetry.com_m = t.com_m;
+            self.telemetry.com_vel_m_s = t.com_vel_m_s;
+            self.telemetry.zmp_desired_m = t.zmp_desired_m;
+            self.telemetry.zmp_estimated_m = t.zmp_estimated_m;
+            self.telemetry.capture_point_m = t.capture_point_m;
+            self.telemetry.zmp_margin_m = t.zmp_margin_m;
+            self.telemetry.mode = ControllerMode::Balancing as u32;
+        } else if self.started {
+            // Missing or partly stale state: keep sending the last command unchanged (the hal
+            // keeps the drivers fed) and say so; never compute on old data.
+            if self.ticks_since_state >= self.stale_limit || state.is_some() {
+                self.telemetry.mode = ControllerMode::Holding as u32;
+                self.telemetry.stale_ticks += 1;
+            }
+        } else {
+            self.telemetry.mode = ControllerMode::Starting as u32;
+        }
+        self.command.state_seq = self.last_state_seq;
+        self.started
+    }
+
+    /// The command to publish (after a `step` that returned true).
+    pub fn command(&mut self, seq: u64, stamp_ns: u64) -> &JointCommandSample {
+        self.command.header = Header { seq, stamp_ns };
+        &self.command
+    }
+
+    /// Telemetry of the last step, with timing filled in by the caller.
+    pub fn telemetry_mut(&mut self) -> &mut ControllerTelemetry {
+        &mut self.telemetry
+    }
+}
+
+/// Runs the loop until SIGINT/SIGTERM.
+pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
+    let params = BalanceParams::from_robot(robot)?;
+    let node = svc::node(&opts.instance)?;
+    let states = svc::subscriber::<JointStateSample>(&node, svc::JOINT_STATE)?;
+    let state_event = svc::listener(&node, svc::JOINT_STATE_EVENT)?;
+    let commands = svc::publisher::<JointCommandSample>(&node, svc::JOINT_COMMAND)?;
+    let command_event = svc::notifier(&node, svc::JOINT_COMMAND_EVENT)?;
+    let telemetry = svc::publisher::<ControllerTelemetry>(&node, svc::TELEMETRY)?;
+
+    let mut tick = Tick::new(robot, &params);
+    let _rt = process::apply_realtime("keel-controller", &params.realtime);
+    let period = (1e9 / params.rate_hz).round() as u64;
+    let mut deadline = ipc_types::monotonic_ns() + period;
+    let mut seq = 0u64;
+    let mut overruns = 0u64;
+    tracing::info!("controller: {} joints, {} Hz, {:?}", robot.joints.len(), params.rate_hz, opts.clock);
+
+    while !process::terminate_requested() {
+        let (wake, latency, state) = match opts.clock {
+            Clock::RealTime => {
+                process::sleep_until(deadline);
+                let wake = ipc_types::monotonic_ns();
+                (wake, wake.saturating_sub(deadline), svc::latest(&states))
+            }
+            Clock::Lockstep => {
+                let mut s = svc::latest(&states);
+                while s.is_none() && !process::terminate_requested() {
+                    svc::wait_until(&state_event, ipc_types::monotonic_ns() + 100_000_000);
+                    s = svc::latest(&states);
+                }
+                let wake = ipc_types::monotonic_ns();
+                let lat = s.map(|s| wake.saturating_sub(s.header.stamp_ns)).unwrap_or(0);
+                (wake, lat, s)
+            }
+        };
+        if process::terminate_requested() {
+            break;
+        }
+        let publish = tick.step(state.as_ref());
+        if publish {
+            seq += 1;
+            svc::publish(&commands, *tick.command(seq, ipc_types::monotonic_ns()));
+            let _ = command_event.notify();
+        }
+        let done = ipc_types::monotonic_ns();
+        if opts.clock == Clock::RealTime {
+            deadline += period;
+            if done > deadline {
+                overruns += 1;
+                // Skip the deadlines already missed rather than bursting to catch up.
+                while deadline < done {
+                    deadline += period;
+                }
+            }
+        }
+        let t = tick.telemetry_mut();
+        t.wakeup_latency_ns = latency;
+        t.compute_ns = done - wake;
+        t.overruns = overruns;
+        t.header = Header { seq: t.tick, stamp_ns: done };
+        svc::publish(&telemetry, *t);
+    }
+    tracing::info!("controller: termination requested, stopping");
+    Ok(())
+}

@@ -1,0 +1,146 @@
+//! The hal's `[hal]` config section: loop timing, reply deadline, watchdog and real-time settings.
+
+use ipc_types::process::RealtimeConfig;
+use ipc_types::robot::{ConfigError, RobotConfig, parse_section};
+use serde::Deserialize;
+
+/// `[hal]` section. Defaults are the documented values below.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HalConfig {
+    /// Cycle rate, Hz (default 1000).
+    pub rate_hz: f64,
+    /// Replies are collected until this fraction of the period after the cycle starts
+    /// (default 0.7; three 8-byte commands and replies need about 0.81 ms of wire at 1 Mbit/s
+    /// worst case, but they overlap with the other buses and are sent back to back).
+    pub reply_deadline_fraction: f64,
+    /// Cycles without a fresh command before every joint is commanded to damping (default 3).
+    pub watchdog_ticks: u32,
+    /// Damping gain commanded by the watchdog and at shutdown, N·m·s/rad (default 2.0).
+    pub damping_kd_nm_s_per_rad: f64,
+    /// How long start-up waits for each motor's reply to "enter motor mode", ms (default 50).
+    pub startup_reply_timeout_ms: f64,
+    /// Start-up attempts per motor before giving up (default 5).
+    pub startup_attempts: u32,
+    /// Lockstep: wall-clock time to wait for a command or for replies before treating the
+    /// cycle as missed, ms (default 500; lockstep decouples simulated from wall time).
+    pub lockstep_timeout_ms: f64,
+    /// Real-time settings of the cycle thread.
+    pub realtime: RealtimeConfig,
+}
+
+impl Default for HalConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            reply_deadline_fraction: 0.7,
+            watchdog_ticks: 3,
+            damping_kd_nm_s_per_rad: 2.0,
+            startup_reply_timeout_ms: 50.0,
+            startup_attempts: 5,
+            lockstep_timeout_ms: 500.0,
+            realtime: RealtimeConfig {
+                fifo_priority: 80,
+                lock_memory: true,
+                cpu: None,
+            },
+        }
+    }
+}
+
+impl HalConfig {
+    /// Parses and validates the `[hal]` section of `robot`.
+    pub fn from_robot(robot: &RobotConfig) -> Result<Self, ConfigError> {
+        let c: HalConfig = parse_section(&robot.hal, "hal", &robot.origin)?;
+        let err = |field: &str, message: String| ConfigError {
+            origin: robot.origin.clone(),
+            field: format!("hal.{field}"),
+            message,
+        };
+        if !(c.rate_hz.is_finite() && c.rate_hz > 0.0 && c.rate_hz <= 10_000.0) {
+            return Err(err("rate_hz", format!("must be in (0, 10000] Hz, got {}", c.rate_hz)));
+        }
+        if !(c.reply_deadline_fraction > 0.0 && c.reply_deadline_fraction < 1.0) {
+            return Err(err(
+                "reply_deadline_fraction",
+                format!("must be in (0, 1), got {}", c.reply_deadline_fraction),
+            ));
+        }
+        if c.watchdog_ticks == 0 {
+            return Err(err("watchdog_ticks", "must be ≥ 1".into()));
+        }
+        // The drivers go limp after about 25 ms without a frame (reference §2): damping must
+        // be commanded before that.
+        let watchdog_s = f64::from(c.watchdog_ticks) / c.rate_hz;
+        if watchdog_s >= 0.020 {
+            return Err(err(
+                "watchdog_ticks",
+                format!(
+                    "{} ticks at {} Hz is {:.1} ms; damping must start well before the drivers' ~25 ms limp timeout (< 20 ms)",
+                    c.watchdog_ticks,
+                    c.rate_hz,
+                    watchdog_s * 1e3
+                ),
+            ));
+        }
+        for j in &robot.joints {
+            if c.damping_kd_nm_s_per_rad > j.motor.kd_max_nm_s_per_rad {
+                return Err(err(
+                    "damping_kd_nm_s_per_rad",
+                    format!("{} exceeds joint `{}`'s motor kd range {}", c.damping_kd_nm_s_per_rad, j.name, j.motor.kd_max_nm_s_per_rad),
+                ));
+            }
+        }
+        if c.damping_kd_nm_s_per_rad.is_nan() || c.damping_kd_nm_s_per_rad <= 0.0 {
+            return Err(err("damping_kd_nm_s_per_rad", "must be > 0".into()));
+        }
+        if c.startup_reply_timeout_ms.is_nan() || c.startup_reply_timeout_ms <= 0.0 || c.startup_attempts == 0 {
+            return Err(err("startup_reply_timeout_ms", "timeout and attempts must be > 0".into()));
+        }
+        if c.lockstep_timeout_ms.is_nan() || c.lockstep_timeout_ms <= 0.0 {
+            return Err(err("lockstep_timeout_ms", "must be > 0".into()));
+        }
+        Ok(c)
+    }
+
+    /// Cycle period, ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn robot_with_hal(hal: &str) -> RobotConfig {
+        let text = ipc_types::robot::REFERENCE_ROBOT_TOML.replace("[hal]\nrate_hz = 1000.0", &format!("[hal]\n{hal}"));
+        RobotConfig::from_toml(&text, "t.toml").unwrap()
+    }
+
+    #[test]
+    fn reference_hal_section_parses_with_defaults() {
+        let c = HalConfig::from_robot(&RobotConfig::reference()).unwrap();
+        assert_eq!(c.watchdog_ticks, 3);
+        assert_eq!(c.period_ns(), 1_000_000);
+    }
+
+    #[test]
+    fn unknown_hal_field_is_named() {
+        let e = HalConfig::from_robot(&robot_with_hal("rate_hz = 1000.0\nwatchdog_tick = 3")).unwrap_err();
+        assert!(e.field.starts_with("hal"), "{e}");
+        assert!(e.message.contains("watchdog_tick"), "{e}");
+    }
+
+    #[test]
+    fn watchdog_slower_than_the_driver_limp_timeout_is_refused() {
+        let e = HalConfig::from_robot(&robot_with_hal("watchdog_ticks = 30")).unwrap_err();
+        assert_eq!(e.field, "hal.watchdog_ticks", "{e}");
+    }
+
+    #[test]
+    fn damping_gain_beyond_a_motor_kd_range_is_refused() {
+        let e = HalConfig::from_robot(&robot_with_hal("damping_kd_nm_s_per_rad = 9.0")).unwrap_err();
+        assert_eq!(e.field, "hal.damping_kd_nm_s_per_rad", "{e}");
+    }
+}

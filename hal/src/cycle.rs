@@ -1,0 +1,351 @@
+//! The hal cycle: one joint-command sample in, one command frame per joint out on its bus,
+//! replies collected until a deadline, one joint-state sample out.
+//!
+//! [`Hal`] is generic over the bus back-end and never allocates after [`Hal::new`]; the process
+//! loop around it (`crate::run`) decides when a cycle happens and what its deadline is.
+
+use crate::bus::{BusSet, CanBus};
+use crate::config::HalConfig;
+use crate::frame::CanFrame;
+use crate::mit::{self, MitCommand, MitRanges, Special};
+use crate::safety::{self, JointLimits, Limited};
+use ipc_types::robot::RobotConfig;
+use ipc_types::{
+    Header, HalCounters, JointCommand, JointCommandSample, JointState, JointStateSample,
+    JointStatus, MAX_JOINTS, hal_flags,
+};
+
+/// A joint as the cycle needs it: addresses, ranges and conversions, no strings.
+#[derive(Debug, Clone, Copy)]
+struct JointRt {
+    bus: usize,
+    can_id: u16,
+    host_id: u16,
+    ranges: MitRanges,
+    limits: JointLimits,
+    direction: f64,
+    zero_offset_rad: f64,
+}
+
+/// Error building or starting the hal.
+#[derive(Debug, thiserror::Error)]
+pub enum HalError {
+    /// A motor never answered "enter motor mode".
+    #[error(
+        "joint `{joint}` (bus `{bus}` on `{interface}`, CAN id {can_id}) did not answer \"enter motor mode\" after {attempts} attempts of {timeout_ms} ms: check power, wiring, the CAN id and the bus bit rate"
+    )]
+    SilentMotor {
+        /// Joint name.
+        joint: String,
+        /// Bus name.
+        bus: String,
+        /// Interface.
+        interface: String,
+        /// CAN id.
+        can_id: u16,
+        /// Attempts made.
+        attempts: u32,
+        /// Timeout per attempt, ms.
+        timeout_ms: f64,
+    },
+    /// The config cannot be served (e.g. a motor id beyond the MIT reply's 8-bit field).
+    #[error("joint `{joint}`: {message}")]
+    Config {
+        /// Joint name.
+        joint: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// The hal core.
+pub struct Hal<B: CanBus> {
+    joints: Vec<JointRt>,
+    /// `reply_map[bus][motor_id]` = joint index + 1 (0: unknown).
+    reply_map: Vec<[u8; 256]>,
+    host_ids: Vec<u16>,
+    buses: BusSet<B>,
+    damping_kd: f64,
+    watchdog_ticks: u32,
+    state: JointStateSample,
+    last_command: Option<JointCommandSample>,
+    missed: u32,
+    damping: bool,
+    replied: [bool; MAX_JOINTS],
+    ever_replied: [bool; MAX_JOINTS],
+    counters: HalCounters,
+    seq: u64,
+}
+
+impl<B: CanBus> Hal<B> {
+    /// Builds the hal for `robot` over `buses` (one per `robot.buses`, same order).
+    pub fn new(robot: &RobotConfig, cfg: &HalConfig, buses: BusSet<B>) -> Result<Self, HalError> {
+        assert_eq!(buses.len(), robot.buses.len(), "one bus endpoint per configured bus");
+        let mut reply_map = vec![[0u8; 256]; robot.buses.len()];
+        let mut joints = Vec::with_capacity(robot.joints.len());
+        for (i, j) in robot.joints.iter().enumerate() {
+            if j.can_id > 0xFF {
+                return Err(HalError::Config {
+                    joint: j.name.clone(),
+                    message: format!("CAN id {} does not fit the MIT reply's 8-bit motor id", j.can_id),
+                });
+            }
+            reply_map[j.bus][usize::from(j.can_id)] = (i + 1) as u8;
+            joints.push(JointRt {
+                bus: j.bus,
+                can_id: j.can_id,
+                host_id: robot.buses[j.bus].host_id,
+                ranges: MitRanges::from(&j.motor),
+                limits: JointLimits::of(j),
+                direction: j.direction,
+                zero_offset_rad: j.zero_offset_rad,
+            });
+        }
+        let mut state = JointStateSample {
+            joint_count: joints.len() as u32,
+            ..Default::default()
+        };
+        for s in &mut state.joints[..joints.len()] {
+            s.status = JointStatus::Fault as u8;
+        }
+        Ok(Self {
+            joints,
+            reply_map,
+            host_ids: robot.buses.iter().map(|b| b.host_id).collect(),
+            buses,
+            damping_kd: cfg.damping_kd_nm_s_per_rad,
+            watchdog_ticks: cfg.watchdog_ticks,
+            state,
+            last_command: None,
+            missed: 0,
+            damping: true,
+            replied: [false; MAX_JOINTS],
+            ever_replied: [false; MAX_JOINTS],
+            counters: HalCounters::default(),
+            seq: 0,
+        })
+    }
+
+    /// The buses, e.g. for a test to inspect them.
+    pub fn buses_mut(&mut self) -> &mut BusSet<B> {
+        &mut self.buses
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> HalCounters {
+        self.counters
+    }
+
+    /// True while the watchdog (or the absence of any command yet) commands damping.
+    pub fn damping(&self) -> bool {
+        self.damping
+    }
+
+    /// The last published state.
+    pub fn state(&self) -> &JointStateSample {
+        &self.state
+    }
+
+    /// Start-up: "enter motor mode" on every joint, requiring a reply from each; the replies
+    /// fill the first state sample. A silent motor stops start-up with an error naming it.
+    pub fn start(&mut self, reply_timeout_ns: u64, attempts: u32, robot: &RobotConfig) -> Result<(), HalError> {
+        self.replied = [false; MAX_JOINTS];
+        for _ in 0..attempts {
+            for i in 0..self.joints.len() {
+                if !self.replied[i] {
+                    let j = self.joints[i];
+                    self.send(j.bus, &mit::special_frame(j.can_id, Special::EnterMotorMode));
+                }
+            }
+            let deadline = ipc_types::monotonic_ns() + reply_timeout_ns;
+            self.collect_replies(deadline);
+            if self.replied[..self.joints.len()].iter().all(|r| *r) {
+                self.finish_state(0, 0);
+                return Ok(());
+            }
+        }
+        let i = (0..self.joints.len()).find(|i| !self.replied[*i]).unwrap_or(0);
+        let j = &robot.joints[i];
+        Err(HalError::SilentMotor {
+            joint: j.name.clone(),
+            bus: robot.buses[j.bus].name.clone(),
+            interface: robot.buses[j.bus].interface.clone(),
+            can_id: j.can_id,
+            attempts,
+            timeout_ms: reply_timeout_ns as f64 / 1e6,
+        })
+    }
+
+    /// One cycle. `fresh` is the command sample that arrived since the last cycle, if any;
+    /// replies are collected until `reply_deadline_ns` (`CLOCK_MONOTONIC`) or until every joint
+    /// answered. Returns the joint-state sample to publish.
+    /// allocates: no; blocks: until the reply deadline at most.
+    pub fn cycle(&mut self, fresh: Option<&JointCommandSample>, reply_deadline_ns: u64) -> &JointStateSample {
+        let n = self.joints.len();
+        let usable = fresh.filter(|c| c.joint_count as usize == n);
+        if let Some(c) = usable {
+            self.last_command = Some(*c);
+            self.missed = 0;
+            self.damping = false;
+        } else {
+            self.missed = self.missed.saturating_add(1);
+            if !self.damping && self.missed >= self.watchdog_ticks {
+                self.damping = true;
+                self.counters.watchdog_trips += 1;
+            }
+        }
+        let mut flags = 0;
+        let command_seq = match (&self.last_command, self.damping) {
+            (Some(c), false) => c.header.seq,
+            _ => 0,
+        };
+        for i in 0..n {
+            let js = if self.damping {
+                safety::damping(self.damping_kd, self.state.joints[i].position_rad)
+            } else {
+                // Not damping implies a command was received.
+                let c = self.last_command.as_ref().map(|c| c.joints[i]).unwrap_or_default();
+                match safety::limit_command(&c, &self.joints[i].limits) {
+                    Limited::Clean(c) => c,
+                    Limited::Clamped(c) => {
+                        flags |= hal_flags::LIMITED;
+                        c
+                    }
+                    Limited::NonFinite => safety::damping(self.damping_kd, self.state.joints[i].position_rad),
+                }
+            };
+            self.send_command(i, &js);
+        }
+        if self.damping {
+            flags |= hal_flags::DAMPING;
+        }
+        self.replied = [false; MAX_JOINTS];
+        self.collect_replies(reply_deadline_ns);
+        for i in 0..n {
+            if !self.replied[i] {
+                self.counters.stale_replies += 1;
+            }
+        }
+        self.counters.cycles += 1;
+        self.finish_state(command_seq, flags);
+        &self.state
+    }
+
+    /// Shutdown: one damping cycle, then "exit motor mode" on every joint.
+    pub fn shutdown(&mut self, reply_timeout_ns: u64) {
+        for i in 0..self.joints.len() {
+            let d = safety::damping(self.damping_kd, self.state.joints[i].position_rad);
+            self.send_command(i, &d);
+        }
+        self.collect_replies(ipc_types::monotonic_ns() + reply_timeout_ns);
+        for i in 0..self.joints.len() {
+            let j = self.joints[i];
+            self.send(j.bus, &mit::special_frame(j.can_id, Special::ExitMotorMode));
+        }
+        self.collect_replies(ipc_types::monotonic_ns() + reply_timeout_ns);
+    }
+
+    fn send_command(&mut self, i: usize, js: &JointCommand) {
+        let j = self.joints[i];
+        let motor = MitCommand {
+            position_rad: j.direction * js.position_rad + j.zero_offset_rad,
+            velocity_rad_s: j.direction * js.velocity_rad_s,
+            kp_nm_per_rad: js.kp_nm_per_rad,
+            kd_nm_s_per_rad: js.kd_nm_s_per_rad,
+            torque_nm: j.direction * js.torque_ff_nm,
+        };
+        // limit_command already rejected non-finite values, so encoding cannot fail here;
+        // if it ever did, sending nothing makes the joint's reply go missing and stale.
+        if let Ok(frame) = mit::encode_command(j.can_id, &motor, &j.ranges) {
+            self.send(j.bus, &frame);
+        }
+    }
+
+    fn send(&mut self, bus: usize, frame: &CanFrame) {
+        match self.buses.send(bus, frame) {
+            Ok(()) => self.counters.frames_tx += 1,
+            Err(_) => self.counters.send_errors += 1,
+        }
+    }
+
+    /// Reads frames until the deadline or until every joint replied this cycle.
+    fn collect_replies(&mut self, deadline_ns: u64) {
+        let n = self.joints.len();
+        loop {
+            // The deadline check matters under a flood, when frames never stop arriving.
+            if self.replied[..n].iter().all(|r| *r) || ipc_types::monotonic_ns() >= deadline_ns {
+                return;
+            }
+            match self.buses.recv_until(deadline_ns) {
+                Ok(None) => return,
+                Ok(Some((bus, frame))) => self.accept(bus, &frame),
+                Err(_) => {
+                    // A bus that fails to receive stays silent; its joints go stale. Avoid
+                    // spinning on a broken bus until the deadline by yielding once.
+                    std::thread::yield_now();
+                    if ipc_types::monotonic_ns() >= deadline_ns {
+                        return;
+                    }
+                }
+            }
+        }
+    }
+
+    fn accept(&mut self, bus: usize, frame: &CanFrame) {
+        let host = self.host_ids[bus];
+        if frame.standard_id() != Some(host) {
+            // Not addressed to the host: another node's traffic, or junk.
+            self.counters.frames_unknown += 1;
+            return;
+        }
+        let Some(&motor_id) = frame.payload().first() else {
+            self.counters.frames_malformed += 1;
+            return;
+        };
+        let slot = self.reply_map[bus][usize::from(motor_id)];
+        if slot == 0 {
+            self.counters.frames_unknown += 1;
+            return;
+        }
+        let i = usize::from(slot - 1);
+        let j = self.joints[i];
+        match mit::decode_reply(frame, j.host_id, &j.ranges) {
+            Ok(r) => {
+                let s = &mut self.state.joints[i];
+                s.position_rad = j.direction * (r.position_rad - j.zero_offset_rad);
+                s.velocity_rad_s = j.direction * r.velocity_rad_s;
+                s.torque_nm = j.direction * r.torque_nm;
+                self.replied[i] = true;
+                self.ever_replied[i] = true;
+                self.counters.frames_rx += 1;
+            }
+            Err(_) => self.counters.frames_malformed += 1,
+        }
+    }
+
+    fn finish_state(&mut self, command_seq: u64, flags: u32) {
+        let n = self.joints.len();
+        for i in 0..n {
+            self.state.joints[i].status = if self.replied[i] {
+                JointStatus::Fresh
+            } else if self.ever_replied[i] {
+                JointStatus::Stale
+            } else {
+                JointStatus::Fault
+            } as u8;
+        }
+        self.seq += 1;
+        self.state.header = Header {
+            seq: self.seq,
+            stamp_ns: ipc_types::monotonic_ns(),
+        };
+        self.state.command_seq = command_seq;
+        self.state.hal_flags = flags;
+        self.state.counters = self.counters;
+    }
+}
+
+/// Shorthand used by tests and tools: a fresh [`JointState`] array view.
+pub fn joint_states(sample: &JointStateSample) -> &[JointState] {
+    &sample.joints[..sample.joint_count as usize]
+}

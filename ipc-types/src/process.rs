@@ -1,0 +1,104 @@
+//! Process plumbing every Keel daemon shares: termination signals and real-time set-up.
+//!
+//! Not part of the wire contract proper, but the one crate all daemons already depend on, so the
+//! same code is not written three times.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+static TERMINATE: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    TERMINATE.store(true, Ordering::SeqCst);
+}
+
+/// Installs SIGINT and SIGTERM handlers that set a flag read by [`terminate_requested`].
+pub fn install_termination_handler() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        let mut sa: libc::sigaction = std::mem::zeroed();
+        sa.sa_sigaction = on_signal as *const () as usize;
+        libc::sigemptyset(&mut sa.sa_mask);
+        libc::sigaction(libc::SIGINT, &sa, std::ptr::null_mut());
+        libc::sigaction(libc::SIGTERM, &sa, std::ptr::null_mut());
+    }
+}
+
+/// True once SIGINT or SIGTERM arrived. allocates: no, blocks: no.
+pub fn terminate_requested() -> bool {
+    TERMINATE.load(Ordering::Relaxed)
+}
+
+/// Real-time settings of a daemon, from its config section.
+#[derive(Debug, Clone, Default, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeConfig {
+    /// SCHED_FIFO priority (1..=99); 0 keeps the default scheduler.
+    pub fifo_priority: i32,
+    /// Lock all current and future pages in memory (`mlockall`).
+    pub lock_memory: bool,
+    /// CPU core to pin the tick thread to; none when absent.
+    pub cpu: Option<usize>,
+}
+
+/// What [`apply_realtime`] managed to do; each refusal is also logged as a warning.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RealtimeReport {
+    /// SCHED_FIFO in force.
+    pub fifo: bool,
+    /// Memory locked.
+    pub memory_locked: bool,
+    /// Pinned to this core.
+    pub pinned: Option<usize>,
+}
+
+/// Applies SCHED_FIFO, mlockall and CPU pinning to the calling thread where permitted, with a
+/// clear warning where not (containers and CI usually refuse SCHED_FIFO).
+pub fn apply_realtime(process: &str, rt: &RealtimeConfig) -> RealtimeReport {
+    let mut report = RealtimeReport::default();
+    if rt.lock_memory {
+        // SAFETY: plain syscall.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+            report.memory_locked = true;
+        } else {
+            tracing::warn!(
+                "{process}: mlockall refused ({}); pages may fault on the tick path",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    if let Some(cpu) = rt.cpu {
+        let ids = core_affinity::get_core_ids().unwrap_or_default();
+        match ids.into_iter().find(|c| c.id == cpu) {
+            Some(core) if core_affinity::set_for_current(core) => report.pinned = Some(cpu),
+            _ => tracing::warn!("{process}: cannot pin to CPU {cpu} (not present or not permitted)"),
+        }
+    }
+    if rt.fifo_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: rt.fifo_priority.clamp(1, 99),
+        };
+        // SAFETY: plain syscall on the calling thread.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+            report.fifo = true;
+        } else {
+            tracing::warn!(
+                "{process}: SCHED_FIFO priority {} refused ({}); running with the default scheduler",
+                rt.fifo_priority,
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    report
+}
+
+/// Sleeps until the absolute `CLOCK_MONOTONIC` time `deadline_ns`. allocates: no.
+pub fn sleep_until(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: valid timespec; EINTR simply returns early and the caller re-checks its deadline.
+    unsafe {
+        libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut());
+    }
+}

@@ -1,0 +1,1187 @@
+//! The whole plant for one robot: a LIPM body carried by two massless legs whose joints are driven
+//! by simulated MIT-mode drivers. [`BipedModel::step`] advances it in substeps of at most
+//! `max_substep_s`; each substep
+//!
+//! 1. lets every driver's watchdog run (limp after `limp_timeout_s` without a frame),
+//! 2. applies the MIT law to every stance joint, whose angles come from flat-foot IK of the CoM
+//!    relative to its foot (so stance encoders show where the CoM is),
+//! 3. splits the weight between the feet in contact, turns their ankle torques into per-foot CoPs
+//!    and a total CoP ([`crate::contact`]),
+//! 4. integrates the body exactly with that CoP and the external force ([`crate::lipm`]),
+//! 5. integrates the swing-leg joints with the servo model ([`crate::servo`]),
+//! 6. checks for a fall, updates stance joint angles, and lets feet lift off or land.
+//!
+//! A foot leaves contact when its load share is below `lift_off_load_share` and the FK of its
+//! commanded joint positions puts its sole more than `lift_off_height_m` above the ground (or when
+//! the CoM moved beyond its leg's reach). A swing foot lands, flat, where its sole comes back down
+//! to the ground after having risen above it. The robot has fallen when no foot is in contact, the
+//! CoM is beyond the reach of every stance leg, or it leans more than `fall_lean_deg` from the
+//! centre of its stance ankles; from then on the body and joints freeze while the drivers keep
+//! answering.
+//!
+//! Everything is allocated in [`BipedModel::new`]; stepping allocates nothing.
+
+use crate::contact::{self, AnkleTorque, FootCop};
+use crate::kinematics::{self, LegAngles};
+use crate::lipm::{self, Lipm, LipmError, LipmState};
+pub use crate::servo::JointCommandJs;
+use crate::servo::{self, DEFAULT_LIMP_TIMEOUT_S, Driver, ServoParams, ServoState};
+use ipc_types::robot::{ConfigError, Geometry, JointKind, Leg, RobotConfig, parse_section};
+use nalgebra::Vector3;
+use serde::Deserialize;
+
+/// The `[plant]` section of the robot description.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantParams {
+    /// Longest integration substep, s (default 0.0005).
+    pub max_substep_s: f64,
+    /// A driver with no frame for this long goes limp, s (default 0.025, reference §2).
+    pub limp_timeout_s: f64,
+    /// Lean from the stance centre beyond which the robot has fallen, degrees (default 30).
+    pub fall_lean_deg: f64,
+    /// Initial horizontal CoM offset from the midpoint of the ankles, world x, y, m (default 0).
+    pub initial_com_offset_m: [f64; 2],
+    /// A foot carrying less than this share of the weight may lift off, 0..0.5 (default 0.05).
+    pub lift_off_load_share: f64,
+    /// A foot below that share lifts off once its commanded sole is higher than this above the
+    /// ground, m (default 0.01).
+    pub lift_off_height_m: f64,
+}
+
+impl Default for PlantParams {
+    fn default() -> Self {
+        Self {
+            max_substep_s: lipm::MAX_SUBSTEP_S,
+            limp_timeout_s: DEFAULT_LIMP_TIMEOUT_S,
+            fall_lean_deg: 30.0,
+            initial_com_offset_m: [0.0, 0.0],
+            lift_off_load_share: 0.05,
+            lift_off_height_m: 0.01,
+        }
+    }
+}
+
+impl PlantParams {
+    /// Parses and validates the `[plant]` section of `robot`.
+    pub fn from_robot(robot: &RobotConfig) -> Result<Self, ConfigError> {
+        let p: Self = parse_section(&robot.plant, "plant", &robot.origin)?;
+        p.validate(&robot.origin)?;
+        Ok(p)
+    }
+
+    /// Checks every field's range; errors name `plant.<field>` in `origin`.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let bad = |field: &str, message: String| ConfigError {
+            origin: origin.to_string(),
+            field: format!("plant.{field}"),
+            message,
+        };
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.max_substep_s) || self.max_substep_s > 0.01 {
+            return Err(bad(
+                "max_substep_s",
+                format!("must lie in (0, 0.01] s, got {}", self.max_substep_s),
+            ));
+        }
+        if !positive(self.limp_timeout_s) {
+            return Err(bad(
+                "limp_timeout_s",
+                format!(
+                    "must be a positive number of s, got {}",
+                    self.limp_timeout_s
+                ),
+            ));
+        }
+        if !(self.fall_lean_deg > 0.0 && self.fall_lean_deg < 90.0) {
+            return Err(bad(
+                "fall_lean_deg",
+                format!("must lie in (0, 90) degrees, got {}", self.fall_lean_deg),
+            ));
+        }
+        if !self.initial_com_offset_m.iter().all(|v| v.is_finite()) {
+            return Err(bad(
+                "initial_com_offset_m",
+                "must be two finite numbers [x, y] in m".to_string(),
+            ));
+        }
+        if !(self.lift_off_load_share >= 0.0 && self.lift_off_load_share < 0.5) {
+            return Err(bad(
+                "lift_off_load_share",
+                format!("must lie in [0, 0.5), got {}", self.lift_off_load_share),
+            ));
+        }
+        if !(self.lift_off_height_m.is_finite() && self.lift_off_height_m >= 0.0) {
+            return Err(bad(
+                "lift_off_height_m",
+                format!("must be ≥ 0 m, got {}", self.lift_off_height_m),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Ground truth of one foot.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FootTruth {
+    /// Ankle joint, world, m (z = ankle height while in contact).
+    pub ankle_m: [f64; 3],
+    /// The foot's CoP, world x, y, m (the ankle projection when unloaded).
+    pub cop_m: [f64; 2],
+    /// True when the ankle torque asked for a CoP beyond the sole (the foot would tip).
+    pub cop_clamped: bool,
+    /// Normal load, N.
+    pub normal_n: f64,
+    /// In contact with the ground.
+    pub in_contact: bool,
+}
+
+/// Ground truth of the whole plant, for reporters and tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Truth {
+    /// Sim time, s.
+    pub time_s: f64,
+    /// CoM position, world, m (z is the fixed LIPM height).
+    pub com_m: [f64; 3],
+    /// CoM velocity, world, m/s.
+    pub com_vel_m_s: [f64; 3],
+    /// Total CoP (ZMP) of the last substep, world x, y, m.
+    pub cop_m: [f64; 2],
+    /// Feet, indexed by `Leg as usize`.
+    pub feet: [FootTruth; 2],
+    /// The robot has fallen.
+    pub fell: bool,
+    /// When it fell, s.
+    pub fell_at_s: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Foot {
+    in_contact: bool,
+    /// Ankle, world, m: fixed while in contact, from FK while swinging.
+    ankle_m: Vector3<f64>,
+    cop: FootCop,
+    normal_n: f64,
+    /// The swing sole has been above the ground since lift-off (it may land again).
+    airborne: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct JointSim {
+    leg: Leg,
+    servo: ServoParams,
+    state: ServoState,
+    tau_nm: f64,
+    driver: Driver,
+}
+
+/// The plant state of one robot. See the module documentation for what a step does.
+#[derive(Debug, Clone)]
+pub struct BipedModel {
+    geometry: Geometry,
+    params: PlantParams,
+    lipm: Lipm,
+    weight_n: f64,
+    /// `|c − stance centre|` beyond which the robot has fallen, m.
+    fall_offset_m: f64,
+    time_s: f64,
+    com: LipmState,
+    cop_m: [f64; 2],
+    feet: [Foot; 2],
+    joints: Vec<JointSim>,
+    leg_joints: [[usize; 6]; 2],
+    fell_at_s: Option<f64>,
+}
+
+/// Sole heights below this count as on the ground (rounding of FK), m.
+const GROUND_EPS_M: f64 = 1e-9;
+
+/// Time offset of the central difference that turns stance IK into joint velocities, s.
+const VELOCITY_PROBE_S: f64 = 1e-5;
+
+impl BipedModel {
+    /// Builds the plant standing on both feet: ankles at `(0, ±hip_width/2)`, the CoM at
+    /// `initial_com_offset_m` from their midpoint at the LIPM height, at rest; every driver limp
+    /// until its first command.
+    pub fn new(robot: &RobotConfig, params: &PlantParams) -> Result<Self, ConfigError> {
+        params.validate(&robot.origin)?;
+        let g = robot.geometry.clone();
+        let lipm = Lipm::from_geometry(&g).map_err(|e| ConfigError {
+            origin: robot.origin.clone(),
+            field: "robot".to_string(),
+            message: e.to_string(),
+        })?;
+        let foot = |leg: Leg| Foot {
+            in_contact: true,
+            ankle_m: Vector3::new(0.0, leg.side() * g.hip_width_m / 2.0, g.ankle_height_m),
+            cop: FootCop::default(),
+            normal_n: 0.0,
+            airborne: false,
+        };
+        let feet = [foot(Leg::Left), foot(Leg::Right)];
+        let joints = robot
+            .joints
+            .iter()
+            .map(|j| JointSim {
+                leg: j.leg,
+                servo: ServoParams::from_joint(j),
+                state: ServoState::default(),
+                tau_nm: 0.0,
+                driver: Driver::new(params.limp_timeout_s),
+            })
+            .collect();
+        let mut m = Self {
+            weight_n: g.mass_kg * g.gravity_m_s2,
+            fall_offset_m: g.com_height_m * params.fall_lean_deg.to_radians().tan(),
+            geometry: g,
+            params: params.clone(),
+            lipm,
+            time_s: 0.0,
+            com: LipmState {
+                pos_m: params.initial_com_offset_m,
+                vel_m_s: [0.0; 2],
+            },
+            cop_m: [0.0; 2],
+            feet,
+            joints,
+            leg_joints: robot.leg_joints,
+            fell_at_s: None,
+        };
+        for leg in Leg::BOTH {
+            m.update_stance_leg(leg).map_err(|e| ConfigError {
+                origin: robot.origin.clone(),
+                field: "plant.initial_com_offset_m".to_string(),
+                message: format!("the {leg:?} leg cannot stand with the CoM there: {e}"),
+            })?;
+        }
+        m.update_contact_forces();
+        Ok(m)
+    }
+
+    /// The plant parameters in use.
+    pub fn params(&self) -> &PlantParams {
+        &self.params
+    }
+
+    /// The robot geometry.
+    pub fn geometry(&self) -> &Geometry {
+        &self.geometry
+    }
+
+    /// Number of joints (wire order of the robot description).
+    pub fn joint_count(&self) -> usize {
+        self.joints.len()
+    }
+
+    /// Sim time, s.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// A command frame for `joint` arrived: its driver holds `cmd` (joint space) and restarts its
+    /// watchdog. Panics when `joint ≥ joint_count()`. allocates: no, blocks: no.
+    pub fn set_command(&mut self, joint: usize, cmd: JointCommandJs) {
+        self.joints[joint].driver.receive_command(cmd);
+    }
+
+    /// Any other frame for `joint` arrived (enter/exit motor mode, set zero): restarts its
+    /// watchdog. Panics when `joint ≥ joint_count()`. allocates: no, blocks: no.
+    pub fn mark_frame(&mut self, joint: usize) {
+        self.joints[joint].driver.receive_frame();
+    }
+
+    /// True when `joint`'s driver holds no command (never commanded, or timed out).
+    pub fn is_limp(&self, joint: usize) -> bool {
+        self.joints[joint].driver.is_limp()
+    }
+
+    /// What `joint`'s encoder and driver report: position (rad), velocity (rad/s) and the torque
+    /// applied over the last substep (N·m). Panics when `joint ≥ joint_count()`.
+    /// allocates: no, blocks: no.
+    pub fn joint_reading(&self, joint: usize) -> (f64, f64, f64) {
+        let j = &self.joints[joint];
+        (j.state.q_rad, j.state.qd_rad_s, j.tau_nm)
+    }
+
+    /// Ground truth now. allocates: no, blocks: no.
+    pub fn truth(&self) -> Truth {
+        let h = self.geometry.com_height_m;
+        let foot = |f: &Foot| FootTruth {
+            ankle_m: [f.ankle_m.x, f.ankle_m.y, f.ankle_m.z],
+            cop_m: f.cop.cop_m,
+            cop_clamped: f.cop.clamped,
+            normal_n: f.normal_n,
+            in_contact: f.in_contact,
+        };
+        Truth {
+            time_s: self.time_s,
+            com_m: [self.com.pos_m[0], self.com.pos_m[1], h],
+            com_vel_m_s: [self.com.vel_m_s[0], self.com.vel_m_s[1], 0.0],
+            cop_m: self.cop_m,
+            feet: [foot(&self.feet[0]), foot(&self.feet[1])],
+            fell: self.fell_at_s.is_some(),
+            fell_at_s: self.fell_at_s,
+        }
+    }
+
+    /// Advances the plant by `dt_s` (s) under the external force `f_ext_n` (world x, y, N, held
+    /// over the interval), in substeps of at most `max_substep_s`. allocates: no, blocks: no.
+    pub fn step(&mut self, dt_s: f64, f_ext_n: [f64; 2]) -> Result<(), LipmError> {
+        let n = lipm::substeps(dt_s, self.params.max_substep_s)?;
+        let h = dt_s / n as f64;
+        for _ in 0..n {
+            self.substep(h, f_ext_n);
+        }
+        Ok(())
+    }
+
+    fn substep(&mut self, h: f64, f_ext_n: [f64; 2]) {
+        for j in &mut self.joints {
+            j.driver.advance(h);
+        }
+        if self.fell_at_s.is_some() {
+            for j in &mut self.joints {
+                j.state.qd_rad_s = 0.0;
+                j.tau_nm = servo::mit_torque(
+                    j.driver.command(),
+                    j.state.q_rad,
+                    0.0,
+                    j.servo.torque_max_nm,
+                );
+            }
+            self.time_s += h;
+            return;
+        }
+
+        let in_contact = self.feet.map(|f| f.in_contact);
+        for j in self
+            .joints
+            .iter_mut()
+            .filter(|j| in_contact[j.leg as usize])
+        {
+            j.tau_nm = servo::mit_torque(
+                j.driver.command(),
+                j.state.q_rad,
+                j.state.qd_rad_s,
+                j.servo.torque_max_nm,
+            );
+        }
+        self.update_contact_forces();
+        let load_share = self.feet.map(|f| f.normal_n / self.weight_n);
+
+        self.com = self.lipm.advance_exact(&self.com, self.cop_m, f_ext_n, h);
+        for j in self
+            .joints
+            .iter_mut()
+            .filter(|j| !in_contact[j.leg as usize])
+        {
+            j.tau_nm = servo::step(&j.servo, &mut j.state, j.driver.command(), h);
+        }
+        self.time_s += h;
+
+        if self.has_fallen() {
+            self.fell_at_s = Some(self.time_s);
+            self.com.vel_m_s = [0.0; 2];
+            for j in &mut self.joints {
+                j.state.qd_rad_s = 0.0;
+            }
+            return;
+        }
+
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            if self.feet[i].in_contact {
+                if self.update_stance_leg(leg).is_err() {
+                    // Beyond this leg's reach (but not every leg's): the leg drags its foot up.
+                    self.lift_off(leg);
+                } else if load_share[i] < self.params.lift_off_load_share
+                    && self.sole_height_m(&self.commanded_angles(leg), leg)
+                        > self.params.lift_off_height_m
+                {
+                    self.lift_off(leg);
+                }
+            } else {
+                self.update_swing_foot(leg);
+            }
+        }
+    }
+
+    /// Loads, per-foot CoPs and the total CoP from the stance joints' torques.
+    fn update_contact_forces(&mut self) {
+        let ankles = self.feet.map(|f| [f.ankle_m.x, f.ankle_m.y]);
+        let loads = contact::normal_loads(
+            self.weight_n,
+            self.com.pos_m,
+            ankles,
+            self.feet.map(|f| f.in_contact),
+        );
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            let torque = AnkleTorque {
+                pitch_nm: self.joints[self.joint(leg, JointKind::AnklePitch)].tau_nm,
+                roll_nm: self.joints[self.joint(leg, JointKind::AnkleRoll)].tau_nm,
+            };
+            let roll = self.joints[self.joint(leg, JointKind::AnkleRoll)]
+                .state
+                .q_rad;
+            self.feet[i].normal_n = loads[i];
+            self.feet[i].cop =
+                contact::foot_cop(&self.geometry.sole, leg, ankles[i], torque, roll, loads[i]);
+        }
+        if let Some(p) = contact::total_cop(self.feet.map(|f| f.cop.cop_m), loads) {
+            self.cop_m = p;
+        }
+    }
+
+    fn joint(&self, leg: Leg, kind: JointKind) -> usize {
+        self.leg_joints[leg as usize][kind as usize]
+    }
+
+    fn com_world(&self) -> Vector3<f64> {
+        Vector3::new(
+            self.com.pos_m[0],
+            self.com.pos_m[1],
+            self.geometry.com_height_m,
+        )
+    }
+
+    fn leg_angles(&self, leg: Leg) -> LegAngles {
+        LegAngles(self.leg_joints[leg as usize].map(|j| self.joints[j].state.q_rad))
+    }
+
+    fn commanded_angles(&self, leg: Leg) -> LegAngles {
+        LegAngles(
+            self.leg_joints[leg as usize].map(|j| self.joints[j].driver.command().position_rad),
+        )
+    }
+
+    /// Height of a leg's sole above the ground for joint angles `q`, m.
+    fn sole_height_m(&self, q: &LegAngles, leg: Leg) -> f64 {
+        self.geometry.com_height_m + kinematics::forward(&self.geometry, leg, q).sole_m.z
+    }
+
+    /// Sets a stance leg's joint angles and velocities from flat-foot IK of the CoM.
+    fn update_stance_leg(&mut self, leg: Leg) -> Result<(), kinematics::IkError> {
+        let g = &self.geometry;
+        let ankle = self.feet[leg as usize].ankle_m;
+        let c = self.com_world();
+        let q = kinematics::flat_foot_ik(g, leg, &(ankle - c))?;
+        // The foot stays put, so the ankle moves by −ċ relative to the pelvis.
+        let dv = Vector3::new(self.com.vel_m_s[0], self.com.vel_m_s[1], 0.0) * VELOCITY_PROBE_S;
+        let ahead = kinematics::flat_foot_ik(g, leg, &(ankle - c - dv));
+        let behind = kinematics::flat_foot_ik(g, leg, &(ankle - c + dv));
+        let qd = match (ahead, behind) {
+            (Ok(a), Ok(b)) => {
+                [0, 1, 2, 3, 4, 5].map(|k| (a.0[k] - b.0[k]) / (2.0 * VELOCITY_PROBE_S))
+            }
+            (Ok(a), Err(_)) => [0, 1, 2, 3, 4, 5].map(|k| (a.0[k] - q.0[k]) / VELOCITY_PROBE_S),
+            (Err(_), Ok(b)) => [0, 1, 2, 3, 4, 5].map(|k| (q.0[k] - b.0[k]) / VELOCITY_PROBE_S),
+            (Err(_), Err(_)) => [0.0; 6],
+        };
+        for (k, &j) in self.leg_joints[leg as usize].iter().enumerate() {
+            self.joints[j].state = ServoState {
+                q_rad: q.0[k],
+                qd_rad_s: qd[k],
+            };
+        }
+        Ok(())
+    }
+
+    fn lift_off(&mut self, leg: Leg) {
+        let f = &mut self.feet[leg as usize];
+        f.in_contact = false;
+        f.airborne = false;
+        f.normal_n = 0.0;
+    }
+
+    /// Moves a swing foot with its joints and lands it when its sole comes down to the ground.
+    fn update_swing_foot(&mut self, leg: Leg) {
+        let pose = kinematics::forward(&self.geometry, leg, &self.leg_angles(leg));
+        let c = self.com_world();
+        let i = leg as usize;
+        self.feet[i].ankle_m = c + pose.ankle_m;
+        let sole_z = self.geometry.com_height_m + pose.sole_m.z;
+        if sole_z > GROUND_EPS_M {
+            self.feet[i].airborne = true;
+        } else if self.feet[i].airborne {
+            let sole = c + pose.sole_m;
+            let swing_ankle = self.feet[i].ankle_m;
+            self.feet[i].ankle_m = Vector3::new(sole.x, sole.y, self.geometry.ankle_height_m);
+            self.feet[i].in_contact = true;
+            if self.update_stance_leg(leg).is_err() {
+                self.feet[i].ankle_m = swing_ankle;
+                self.feet[i].in_contact = false;
+            }
+        }
+    }
+
+    fn has_fallen(&self) -> bool {
+        let c = self.com_world();
+        let reach = self.geometry.thigh_length_m + self.geometry.shank_length_m;
+        let (mut stance, mut in_reach) = (0usize, false);
+        let mut centre = [0.0; 2];
+        for leg in Leg::BOTH {
+            let f = &self.feet[leg as usize];
+            if f.in_contact {
+                stance += 1;
+                centre[0] += f.ankle_m.x;
+                centre[1] += f.ankle_m.y;
+                let hip = c + kinematics::hip_position(&self.geometry, leg);
+                in_reach |= (f.ankle_m - hip).norm() <= reach;
+            }
+        }
+        if stance == 0 || !in_reach {
+            return true;
+        }
+        let dx = self.com.pos_m[0] - centre[0] / stance as f64;
+        let dy = self.com.pos_m[1] - centre[1] / stance as f64;
+        dx.hypot(dy) > self.fall_offset_m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::{flat_foot_ik, forward, hip_position};
+    use nalgebra::Matrix3;
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! {
+        static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+    }
+
+    /// Counts this thread's allocations, so that one test can assert the step allocates nothing
+    /// while others run in parallel.
+    struct CountingAllocator;
+
+    // SAFETY: forwards to the system allocator unchanged; the counter is a plain thread-local.
+    unsafe impl GlobalAlloc for CountingAllocator {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+            // SAFETY: same contract as the caller's.
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            // SAFETY: same contract as the caller's.
+            unsafe { System.dealloc(ptr, layout) }
+        }
+        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+            // SAFETY: same contract as the caller's.
+            unsafe { System.realloc(ptr, layout, new_size) }
+        }
+    }
+
+    #[global_allocator]
+    static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+    const DT: f64 = 1e-3;
+
+    fn robot() -> RobotConfig {
+        RobotConfig::reference()
+    }
+
+    fn model(offset: [f64; 2]) -> BipedModel {
+        let params = PlantParams {
+            initial_com_offset_m: offset,
+            ..PlantParams::default()
+        };
+        BipedModel::new(&robot(), &params).unwrap()
+    }
+
+    fn torque(tau: f64) -> JointCommandJs {
+        JointCommandJs {
+            torque_ff_nm: tau,
+            ..JointCommandJs::default()
+        }
+    }
+
+    fn hold(q: f64, kp: f64, kd: f64) -> JointCommandJs {
+        JointCommandJs {
+            position_rad: q,
+            kp_nm_per_rad: kp,
+            kd_nm_s_per_rad: kd,
+            ..JointCommandJs::default()
+        }
+    }
+
+    /// Flat-foot angles that put `leg`'s ankle `lift_m` above the ground at `x_m`, on its nominal
+    /// line `y = ±hip_width/2`, with the CoM at `com_xy_m`.
+    fn leg_target(g: &Geometry, leg: Leg, com_xy_m: [f64; 2], x_m: f64, lift_m: f64) -> LegAngles {
+        let ankle = Vector3::new(
+            x_m,
+            leg.side() * g.hip_width_m / 2.0,
+            g.ankle_height_m + lift_m,
+        );
+        let com = Vector3::new(com_xy_m[0], com_xy_m[1], g.com_height_m);
+        flat_foot_ik(g, leg, &(ankle - com)).unwrap()
+    }
+
+    fn command_leg(m: &mut BipedModel, r: &RobotConfig, leg: Leg, q: &LegAngles) {
+        for (k, &j) in r.leg_joints[leg as usize].iter().enumerate() {
+            m.set_command(j, hold(q.0[k], 200.0, 4.0));
+        }
+    }
+
+    fn ankle_joint(r: &RobotConfig, leg: Leg, kind: JointKind) -> usize {
+        r.joint_index(leg, kind)
+    }
+
+    #[test]
+    fn with_the_com_over_the_cop_and_zero_ankle_torque_the_robot_stays_put() {
+        for offset in [[0.0, 0.0], [0.0, 0.05], [0.0, -0.08]] {
+            let mut m = model(offset);
+            for _ in 0..2000 {
+                m.step(DT, [0.0; 2]).unwrap();
+            }
+            let t = m.truth();
+            assert!(!t.fell, "{offset:?}");
+            assert!(
+                (t.com_m[0] - offset[0]).abs() < 1e-12 && (t.com_m[1] - offset[1]).abs() < 1e-12,
+                "{offset:?}: {t:?}"
+            );
+            assert!(
+                t.com_vel_m_s[0].abs() < 1e-12 && t.com_vel_m_s[1].abs() < 1e-12,
+                "{t:?}"
+            );
+            assert!(
+                (t.cop_m[0] - offset[0]).abs() < 1e-12 && (t.cop_m[1] - offset[1]).abs() < 1e-12,
+                "{t:?}"
+            );
+            let w = 70.0 * 9.81;
+            let left = (offset[1] + 0.1) / 0.2;
+            assert!((t.feet[0].normal_n - left * w).abs() < 1e-9, "{t:?}");
+            assert!(
+                (t.feet[1].normal_n - (1.0 - left) * w).abs() < 1e-9,
+                "{t:?}"
+            );
+            assert!((t.time_s - 2.0).abs() < 1e-9);
+        }
+    }
+
+    /// First time `0.01·cosh(ωt)` exceeds `limit`.
+    fn analytic_crossing(x0: f64, omega: f64, limit: f64) -> f64 {
+        (limit / x0).acosh() / omega
+    }
+
+    #[test]
+    fn com_offset_with_zero_torque_falls_when_the_analytic_lipm_solution_says() {
+        let r = robot();
+        let g = &r.geometry;
+        let w = g.omega();
+        let x0 = 0.01;
+        // Default lean limit: the legs run out of reach first, at |d| = thigh + shank.
+        let reach = g.thigh_length_m + g.shank_length_m;
+        let drop = g.com_height_m - g.com_above_hip_m - g.ankle_height_m;
+        let reach_x = (reach * reach - drop * drop).sqrt();
+        let lean_x = g.com_height_m * 30f64.to_radians().tan();
+        assert!(reach_x < lean_x);
+        // A tighter lean limit: the lean decides.
+        let lean10_x = g.com_height_m * 10f64.to_radians().tan();
+        for (lean_deg, limit_x) in [(30.0, reach_x), (10.0, lean10_x)] {
+            let params = PlantParams {
+                initial_com_offset_m: [x0, 0.0],
+                fall_lean_deg: lean_deg,
+                ..PlantParams::default()
+            };
+            let mut m = BipedModel::new(&r, &params).unwrap();
+            let expected = analytic_crossing(x0, w, limit_x);
+            while !m.truth().fell && m.time_s() < 3.0 {
+                m.step(DT, [0.0; 2]).unwrap();
+                let t = m.truth();
+                if !t.fell {
+                    let c = x0 * (w * t.time_s).cosh();
+                    assert!(
+                        (t.com_m[0] - c).abs() < 1e-11 * c.max(1.0),
+                        "t={}: {} vs {c}",
+                        t.time_s,
+                        t.com_m[0]
+                    );
+                }
+            }
+            let at = m.truth().fell_at_s.expect("it falls");
+            assert!(
+                at >= expected && at <= expected + params.max_substep_s + 1e-12,
+                "lean {lean_deg}: fell at {at}, analytic {expected}"
+            );
+        }
+    }
+
+    #[test]
+    fn fallen_robot_freezes_and_keeps_answering() {
+        let mut m = model([0.05, 0.0]);
+        while !m.truth().fell {
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        let at = m.truth();
+        let knee = robot().joint_index(Leg::Left, JointKind::Knee);
+        m.set_command(knee, torque(5.0));
+        for _ in 0..100 {
+            m.step(DT, [100.0, 0.0]).unwrap();
+        }
+        let t = m.truth();
+        assert_eq!(t.fell_at_s, at.fell_at_s);
+        assert_eq!(t.com_m, at.com_m);
+        assert_eq!(t.com_vel_m_s, [0.0; 3]);
+        assert!((t.time_s - at.time_s - 0.1).abs() < 1e-9);
+        assert_eq!(
+            m.joint_reading(knee).2,
+            0.0,
+            "the 25 ms watchdog has run out"
+        );
+        m.set_command(knee, torque(5.0));
+        m.step(DT, [0.0; 2]).unwrap();
+        assert_eq!(m.joint_reading(knee).2, 5.0, "drivers still apply commands");
+    }
+
+    #[test]
+    fn constant_ankle_torque_gives_the_predicted_cop_and_acceleration() {
+        let r = robot();
+        let g = &r.geometry;
+        let (m_kg, grav, w) = (g.mass_kg, g.gravity_m_s2, g.omega());
+        let c0 = [0.0, 0.03];
+        let mut m = model(c0);
+        let (tau_pitch, tau_roll_left) = (20.0, 3.0);
+        for leg in Leg::BOTH {
+            m.set_command(
+                ankle_joint(&r, leg, JointKind::AnklePitch),
+                torque(tau_pitch),
+            );
+        }
+        m.set_command(
+            ankle_joint(&r, Leg::Left, JointKind::AnkleRoll),
+            torque(tau_roll_left),
+        );
+        let h = 0.5e-3;
+        m.step(h, [0.0; 2]).unwrap();
+        let t = m.truth();
+
+        // Independently: split, ankle roll from the leg geometry, CoP from the moment balance.
+        let share_left = (c0[1] + 0.1) / 0.2;
+        let n = [share_left * m_kg * grav, (1.0 - share_left) * m_kg * grav];
+        let mut p = [0.0; 2];
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            let ankle_y = leg.side() * g.hip_width_m / 2.0;
+            let dy_leg = ankle_y - (c0[1] + leg.side() * g.hip_width_m / 2.0);
+            let dz_leg = g.ankle_height_m - (g.com_height_m - g.com_above_hip_m);
+            let q_roll = -dy_leg.atan2(-dz_leg);
+            let roll_torque = if leg == Leg::Left { tau_roll_left } else { 0.0 };
+            let foot = [
+                tau_pitch * q_roll.cos() / n[i],
+                ankle_y - roll_torque / n[i],
+            ];
+            assert!(
+                (t.feet[i].cop_m[0] - foot[0]).abs() < 1e-12
+                    && (t.feet[i].cop_m[1] - foot[1]).abs() < 1e-12,
+                "{leg:?}: {:?} vs {foot:?}",
+                t.feet[i].cop_m
+            );
+            assert!((t.feet[i].normal_n - n[i]).abs() < 1e-9);
+            for k in 0..2 {
+                p[k] += n[i] * foot[k] / (m_kg * grav);
+            }
+        }
+        assert!(
+            (t.cop_m[0] - p[0]).abs() < 1e-12 && (t.cop_m[1] - p[1]).abs() < 1e-12,
+            "{:?} vs {p:?}",
+            t.cop_m
+        );
+        assert!(p[0] > 0.05, "the pitch torque moved the CoP forward");
+        for k in 0..2 {
+            let a = w * w * (c0[k] - p[k]);
+            let measured = t.com_vel_m_s[k] / h;
+            assert!(
+                (measured - a).abs() < 1e-5 * a.abs(),
+                "axis {k}: {measured} vs {a}"
+            );
+        }
+    }
+
+    #[test]
+    fn stance_encoders_show_the_ik_of_the_truth_com() {
+        let r = robot();
+        let g = &r.geometry;
+        let mut m = model([0.02, 0.04]);
+        let mut prev: Option<Vec<(f64, f64, f64)>> = None;
+        for _ in 0..300 {
+            for leg in Leg::BOTH {
+                m.set_command(ankle_joint(&r, leg, JointKind::AnklePitch), torque(-15.0));
+            }
+            m.step(DT, [10.0, -5.0]).unwrap();
+            let t = m.truth();
+            let readings: Vec<_> = (0..m.joint_count()).map(|j| m.joint_reading(j)).collect();
+            let c = Vector3::from(t.com_m);
+            for leg in Leg::BOTH {
+                let foot = t.feet[leg as usize];
+                assert!(foot.in_contact);
+                let rel = Vector3::from(foot.ankle_m) - c;
+                let q = LegAngles(r.leg_joints[leg as usize].map(|j| readings[j].0));
+                let ik = flat_foot_ik(g, leg, &rel).unwrap();
+                for k in 0..6 {
+                    assert!((q.0[k] - ik.0[k]).abs() < 1e-12, "{leg:?} joint {k}");
+                }
+                let pose = forward(g, leg, &q);
+                assert!(
+                    (pose.ankle_m - rel).norm() < 1e-12,
+                    "FK of the encoders reaches the foot"
+                );
+                assert!(
+                    (pose.foot_rotation - Matrix3::identity()).norm() < 1e-12,
+                    "foot flat"
+                );
+            }
+            if let Some(before) = &prev {
+                // Velocities agree with the change of position (trapezoid over one step).
+                for j in 0..m.joint_count() {
+                    let dq = readings[j].0 - before[j].0;
+                    let mean_v = 0.5 * (readings[j].1 + before[j].1) * DT;
+                    assert!(
+                        (dq - mean_v).abs() < 1e-8 * (1.0 + dq.abs()),
+                        "joint {j}: {dq} vs {mean_v}"
+                    );
+                }
+            }
+            prev = Some(readings);
+        }
+        assert!(m.truth().com_vel_m_s[0].abs() > 0.05, "the CoM did move");
+    }
+
+    #[test]
+    fn momentum_change_equals_the_integrated_lipm_force() {
+        let r = robot();
+        let g = &r.geometry;
+        let (mass, w) = (g.mass_kg, g.omega());
+        let mut m = model([0.005, 0.02]);
+        let f = [30.0, -15.0];
+        let h = 0.5e-3;
+        let v0 = m.truth().com_vel_m_s;
+        let mut impulse = [0.0; 2];
+        for _ in 0..400 {
+            for leg in Leg::BOTH {
+                m.set_command(ankle_joint(&r, leg, JointKind::AnklePitch), torque(10.0));
+            }
+            let before = m.truth();
+            m.step(h, f).unwrap();
+            let after = m.truth();
+            // The CoP reported after a one-substep step is the one that acted during it.
+            for k in 0..2 {
+                let fa = mass * w * w * (before.com_m[k] - after.cop_m[k]) + f[k];
+                let fb = mass * w * w * (after.com_m[k] - after.cop_m[k]) + f[k];
+                impulse[k] += 0.5 * (fa + fb) * h;
+            }
+        }
+        let t = m.truth();
+        assert!(!t.fell && t.feet.iter().all(|f| f.in_contact));
+        for k in 0..2 {
+            let dp = mass * (t.com_vel_m_s[k] - v0[k]);
+            assert!(
+                (dp - impulse[k]).abs() < 1e-6 * impulse[k].abs().max(1.0),
+                "axis {k}: m·Δv {dp} vs ∫F dt {}",
+                impulse[k]
+            );
+            assert!(dp.abs() > 1.0, "axis {k}: the test exercised the dynamics");
+        }
+    }
+
+    #[test]
+    fn silent_drivers_go_limp_and_the_cop_returns_to_the_ankles() {
+        let r = robot();
+        let mut m = model([0.0, 0.0]);
+        let pitch = [Leg::Left, Leg::Right].map(|l| ankle_joint(&r, l, JointKind::AnklePitch));
+        for &j in &pitch {
+            m.set_command(j, torque(20.0));
+        }
+        for _ in 0..24 {
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        assert!(
+            m.truth().cop_m[0] > 0.05,
+            "24 ms after the frame the torque still acts"
+        );
+        assert_eq!(m.joint_reading(pitch[0]).2, 20.0);
+        m.mark_frame(pitch[0]);
+        m.mark_frame(pitch[1]);
+        for _ in 0..24 {
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        assert!(
+            !m.is_limp(pitch[0]),
+            "a special frame restarted the watchdog"
+        );
+        for _ in 0..2 {
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        assert!(m.is_limp(pitch[0]) && m.is_limp(pitch[1]));
+        m.step(DT, [0.0; 2]).unwrap();
+        let t = m.truth();
+        assert_eq!(m.joint_reading(pitch[0]).2, 0.0, "limp: no torque");
+        assert_eq!(
+            t.feet[0].cop_m,
+            [t.feet[0].ankle_m[0], t.feet[0].ankle_m[1]]
+        );
+        assert_eq!(
+            t.feet[1].cop_m,
+            [t.feet[1].ankle_m[0], t.feet[1].ankle_m[1]]
+        );
+    }
+
+    #[test]
+    fn unloaded_foot_lifts_when_commanded_up_and_lands_where_its_sole_meets_the_ground() {
+        let r = robot();
+        let g = &r.geometry;
+        let c0 = [0.0, g.hip_width_m / 2.0]; // over the left ankle: the right foot carries nothing
+        let mut m = model(c0);
+        let command = |m: &mut BipedModel, q: &LegAngles| command_leg(m, &r, Leg::Right, q);
+        let up = leg_target(g, Leg::Right, c0, 0.0, 0.05);
+        command(&mut m, &up);
+        m.step(DT, [0.0; 2]).unwrap();
+        let t = m.truth();
+        assert!(!t.feet[1].in_contact && t.feet[0].in_contact, "{t:?}");
+        assert!((t.feet[0].normal_n - g.mass_kg * g.gravity_m_s2).abs() < 1e-9);
+        for _ in 0..500 {
+            command(&mut m, &up);
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        let t = m.truth();
+        assert!(!t.feet[1].in_contact);
+        assert!(
+            (t.feet[1].ankle_m[2] - (g.ankle_height_m + 0.05)).abs() < 2e-3,
+            "{:?}",
+            t.feet[1]
+        );
+
+        let down = leg_target(g, Leg::Right, c0, 0.05, -0.02);
+        let mut steps = 0;
+        while !m.truth().feet[1].in_contact {
+            command(&mut m, &down);
+            m.step(DT, [0.0; 2]).unwrap();
+            steps += 1;
+            assert!(steps < 1000, "the foot never landed");
+        }
+        let t = m.truth();
+        assert_eq!(t.feet[1].ankle_m[2], g.ankle_height_m, "landed flat");
+        // Somewhere on the way from above (0, −w/2) to above (0.05, −w/2).
+        let landed = t.feet[1].ankle_m;
+        assert!(
+            landed[0] > 0.0 && landed[0] < 0.055 && (landed[1] + g.hip_width_m / 2.0).abs() < 0.01,
+            "{:?}",
+            t.feet[1]
+        );
+        // Throughout, the CoM stood over the stance ankle with zero torque: it has not moved.
+        assert!(
+            (t.com_m[0] - c0[0]).abs() < 1e-12 && (t.com_m[1] - c0[1]).abs() < 1e-12,
+            "{t:?}"
+        );
+        assert!(!t.fell);
+        // The landed leg's encoders show the CoM again.
+        let rel = Vector3::from(t.feet[1].ankle_m) - Vector3::from(t.com_m);
+        let q = LegAngles(r.leg_joints[Leg::Right as usize].map(|j| m.joint_reading(j).0));
+        assert!((forward(g, Leg::Right, &q).ankle_m - rel).norm() < 1e-12);
+        for _ in 0..100 {
+            command(&mut m, &down);
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        assert!(
+            m.truth().feet[1].in_contact,
+            "a foot commanded into the ground stays down"
+        );
+    }
+
+    #[test]
+    fn loaded_foot_stays_down_even_when_commanded_up() {
+        let r = robot();
+        let mut m = model([0.0, 0.0]);
+        let up = leg_target(&r.geometry, Leg::Right, [0.0, 0.0], 0.0, 0.05);
+        for _ in 0..100 {
+            command_leg(&mut m, &r, Leg::Right, &up);
+            m.step(DT, [0.0; 2]).unwrap();
+            assert!(m.truth().feet[1].in_contact, "half the weight on it");
+        }
+        // Once the CoM stands over the other ankle, the same command lifts it.
+        let mut m = model([0.0, r.geometry.hip_width_m / 2.0 - 0.005]);
+        command_leg(&mut m, &r, Leg::Right, &up);
+        m.step(DT, [0.0; 2]).unwrap();
+        assert!(
+            !m.truth().feet[1].in_contact,
+            "2.5 % of the weight: below the 5 % threshold"
+        );
+    }
+
+    #[test]
+    fn foot_that_lifted_off_lands_only_after_rising_so_contact_does_not_flicker() {
+        let r = robot();
+        let g = &r.geometry;
+        let c0 = [0.0, g.hip_width_m / 2.0];
+        let mut m = model(c0);
+        // Commanded up, but with no gains: the foot is let go and nothing raises it.
+        let up = leg_target(g, Leg::Right, c0, 0.0, 0.05);
+        let mut changes = 0;
+        let mut was = true;
+        for _ in 0..100 {
+            for (k, &j) in r.leg_joints[Leg::Right as usize].iter().enumerate() {
+                m.set_command(j, hold(up.0[k], 0.0, 0.0));
+            }
+            m.step(DT, [0.0; 2]).unwrap();
+            let now = m.truth().feet[1].in_contact;
+            changes += usize::from(now != was);
+            was = now;
+        }
+        assert_eq!(
+            changes, 1,
+            "lifted once, and did not land again at ground level"
+        );
+    }
+
+    #[test]
+    fn stance_joint_damping_acts_on_the_velocity_the_encoders_report() {
+        let r = robot();
+        let mut m = model([0.03, 0.0]);
+        let kd = 5.0;
+        let j = r.joint_index(Leg::Left, JointKind::AnklePitch);
+        let h = 0.5e-3;
+        for _ in 0..200 {
+            m.set_command(j, hold(0.0, 0.0, kd));
+            let (_, qd_before, _) = m.joint_reading(j);
+            m.step(h, [0.0; 2]).unwrap();
+            let (_, _, tau) = m.joint_reading(j);
+            assert!(
+                (tau + kd * qd_before).abs() < 1e-12,
+                "{tau} vs {}",
+                -kd * qd_before
+            );
+        }
+        let (_, qd, tau) = m.joint_reading(j);
+        assert!(
+            qd.abs() > 0.05 && tau.abs() > 0.25,
+            "the CoM moved the stance ankle: q̇ {qd}, τ {tau}"
+        );
+    }
+
+    #[test]
+    fn plant_params_parse_with_documented_defaults_and_name_bad_fields() {
+        let r = robot();
+        assert_eq!(PlantParams::from_robot(&r).unwrap(), PlantParams::default());
+        let d = PlantParams::default();
+        assert_eq!(
+            (d.max_substep_s, d.limp_timeout_s, d.fall_lean_deg),
+            (0.0005, 0.025, 30.0)
+        );
+        assert_eq!(
+            (
+                d.initial_com_offset_m,
+                d.lift_off_load_share,
+                d.lift_off_height_m
+            ),
+            ([0.0, 0.0], 0.05, 0.01)
+        );
+
+        let mut bad = r.clone();
+        bad.plant = toml::from_str("fall_lean_deg = 20.0\nsubstep_max = 0.001").unwrap();
+        let e = PlantParams::from_robot(&bad).unwrap_err();
+        assert!(
+            e.field.starts_with("plant") && e.message.contains("substep_max"),
+            "{e}"
+        );
+
+        bad.plant = toml::from_str("max_substep_s = -0.001").unwrap();
+        assert_eq!(
+            PlantParams::from_robot(&bad).unwrap_err().field,
+            "plant.max_substep_s"
+        );
+
+        bad.plant = toml::from_str("fall_lean_deg = 25.0").unwrap();
+        assert_eq!(PlantParams::from_robot(&bad).unwrap().fall_lean_deg, 25.0);
+
+        let far = PlantParams {
+            initial_com_offset_m: [0.4, 0.0],
+            ..PlantParams::default()
+        };
+        let e = BipedModel::new(&r, &far).unwrap_err();
+        assert_eq!(e.field, "plant.initial_com_offset_m", "{e}");
+    }
+
+    #[test]
+    fn a_step_is_cut_into_substeps_of_at_most_the_bound() {
+        // One 10 ms step equals twenty 0.5 ms steps (the CoP is re-evaluated every substep).
+        let r = robot();
+        let mut a = model([0.01, 0.0]);
+        let mut b = model([0.01, 0.0]);
+        for m in [&mut a, &mut b] {
+            for leg in Leg::BOTH {
+                let j = r.joint_index(leg, JointKind::AnklePitch);
+                m.set_command(j, hold(-0.42, 300.0, 2.0));
+            }
+        }
+        a.step(0.01, [0.0; 2]).unwrap();
+        for _ in 0..20 {
+            b.step(0.5e-3, [0.0; 2]).unwrap();
+        }
+        let (ta, tb) = (a.truth(), b.truth());
+        assert!((ta.time_s - tb.time_s).abs() < 1e-15);
+        for k in 0..2 {
+            assert!(
+                (ta.com_m[k] - tb.com_m[k]).abs() < 1e-15
+                    && (ta.com_vel_m_s[k] - tb.com_vel_m_s[k]).abs() < 1e-14,
+                "{ta:?} vs {tb:?}"
+            );
+        }
+        // With the CoP frozen over the whole step instead, the result would differ.
+        let mut c = model([0.01, 0.0]);
+        for leg in Leg::BOTH {
+            c.set_command(
+                r.joint_index(leg, JointKind::AnklePitch),
+                hold(-0.42, 300.0, 2.0),
+            );
+        }
+        let start = c.com;
+        c.step(0.5e-3, [0.0; 2]).unwrap();
+        let frozen = c.lipm.advance_exact(&start, c.cop_m, [0.0; 2], 0.01);
+        let gap = (frozen.vel_m_s[0] - ta.com_vel_m_s[0]).abs();
+        assert!(gap > 1e-9, "the CoP feedback acts within the step: {gap}");
+        assert!(a.step(-1.0, [0.0; 2]).is_err());
+    }
+
+    #[test]
+    fn stepping_does_not_allocate() {
+        let r = robot();
+        let mut m = model([0.01, 0.1]);
+        let up = leg_target(&r.geometry, Leg::Right, [0.01, 0.1], 0.0, 0.05);
+        let scenario = crate::disturbance::Scenario::from_toml(
+            "[[push]]\nkind = \"gaussian\"\nstart_s = 0.0\nforce_n = [5.0, 5.0]\nseed = 1\n",
+            "t",
+            1e-3,
+        )
+        .unwrap();
+        let before = ALLOCATIONS.with(|c| c.get());
+        for k in 0..500 {
+            command_leg(&mut m, &r, Leg::Right, &up);
+            m.mark_frame(0);
+            let f = scenario.force_at(k as f64 * 1e-3);
+            m.step(1e-3, f).unwrap();
+            let t = m.truth();
+            std::hint::black_box((t, m.joint_reading(k % 12)));
+        }
+        let after = ALLOCATIONS.with(|c| c.get());
+        assert!(
+            !m.truth().feet[1].in_contact,
+            "the run exercised swing legs"
+        );
+        assert_eq!(
+            after - before,
+            0,
+            "step, truth, joint_reading and force_at allocated"
+        );
+    }
+
+    #[test]
+    fn hip_positions_follow_the_shared_convention() {
+        let g = robot().geometry;
+        let h = hip_position(&g, Leg::Right);
+        assert_eq!(
+            [h.x, h.y, h.z],
+            [0.0, -g.hip_width_m / 2.0, -g.com_above_hip_m]
+        );
+    }
+}

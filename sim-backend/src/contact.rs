@@ -1,0 +1,338 @@
+//! Foot contact: where each foot's centre of pressure (CoP) lies given its ankle joint torques and
+//! normal load, how the body's weight splits between two feet, and the total CoP that drives the
+//! LIPM body.
+//!
+//! The foot is massless, so the ground reaction balances the ankle joint torques (which act on the
+//! foot about the joint axes). With the foot flat, the pitch axis is `(0, cos r, sin r)` in the
+//! world (its roll `r = −q_ankle_roll` comes from the hip) and the roll axis is world x; a normal
+//! force `N` at `(dx, dy)` from the ankle's ground projection exerts `(dy·N, −dx·N)` about the
+//! ankle, hence `dx = τ_pitch·cos(q_ankle_roll)/N`, `dy = −τ_roll/N`. A CoP beyond the sole is
+//! clamped to its edge (the foot would start to tip). Feet keep yaw 0 in stance, so soles are
+//! axis-aligned rectangles ([`Sole::bounds`]).
+
+use ipc_types::robot::{Leg, Sole};
+
+/// Ankle joint torques of one foot, N·m (the joint torques, acting on the foot).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AnkleTorque {
+    /// Torque about the ankle pitch axis, N·m.
+    pub pitch_nm: f64,
+    /// Torque about the ankle roll axis, N·m.
+    pub roll_nm: f64,
+}
+
+/// One foot's CoP.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FootCop {
+    /// CoP on the ground, world x, y, m.
+    pub cop_m: [f64; 2],
+    /// True when the torque asked for a CoP beyond the sole and it was clamped to the edge.
+    pub clamped: bool,
+}
+
+/// The CoP of one foot whose ankle projects to `ankle_xy_m` (m), carrying `normal_n` (N), with
+/// the ankle roll joint at `ankle_roll_rad`. With no load the CoP is the ankle projection.
+/// allocates: no, blocks: no.
+pub fn foot_cop(
+    sole: &Sole,
+    leg: Leg,
+    ankle_xy_m: [f64; 2],
+    torque: AnkleTorque,
+    ankle_roll_rad: f64,
+    normal_n: f64,
+) -> FootCop {
+    if normal_n <= 0.0 {
+        return FootCop {
+            cop_m: ankle_xy_m,
+            clamped: false,
+        };
+    }
+    let [x_min, x_max, y_min, y_max] = sole.bounds(leg);
+    let dx = torque.pitch_nm * ankle_roll_rad.cos() / normal_n;
+    let dy = -torque.roll_nm / normal_n;
+    let (cx, cy) = (dx.clamp(x_min, x_max), dy.clamp(y_min, y_max));
+    FootCop {
+        cop_m: [ankle_xy_m[0] + cx, ankle_xy_m[1] + cy],
+        clamped: cx != dx || cy != dy,
+    }
+}
+
+/// The left foot's share `t ∈ [0, 1]` of the weight in double support: the CoM's horizontal
+/// position `com_xy_m` projected on the line from the right ankle to the left (m, world).
+/// Coincident ankles share equally. allocates: no, blocks: no.
+pub fn left_share(
+    com_xy_m: [f64; 2],
+    left_ankle_xy_m: [f64; 2],
+    right_ankle_xy_m: [f64; 2],
+) -> f64 {
+    let d = [
+        left_ankle_xy_m[0] - right_ankle_xy_m[0],
+        left_ankle_xy_m[1] - right_ankle_xy_m[1],
+    ];
+    let len2 = d[0] * d[0] + d[1] * d[1];
+    if len2 <= 0.0 {
+        return 0.5;
+    }
+    let rel = [
+        com_xy_m[0] - right_ankle_xy_m[0],
+        com_xy_m[1] - right_ankle_xy_m[1],
+    ];
+    ((rel[0] * d[0] + rel[1] * d[1]) / len2).clamp(0.0, 1.0)
+}
+
+/// Normal loads `[left, right]`, N, for a body of weight `weight_n` (N): split by [`left_share`]
+/// when both feet are in contact, all on the one in contact, none when neither is.
+/// `ankles_xy_m` is indexed by `Leg as usize`. allocates: no, blocks: no.
+pub fn normal_loads(
+    weight_n: f64,
+    com_xy_m: [f64; 2],
+    ankles_xy_m: [[f64; 2]; 2],
+    in_contact: [bool; 2],
+) -> [f64; 2] {
+    match in_contact {
+        [true, true] => {
+            let t = left_share(com_xy_m, ankles_xy_m[0], ankles_xy_m[1]);
+            [t * weight_n, (1.0 - t) * weight_n]
+        }
+        [true, false] => [weight_n, 0.0],
+        [false, true] => [0.0, weight_n],
+        [false, false] => [0.0, 0.0],
+    }
+}
+
+/// The total CoP `Σ Nᵢ pᵢ / Σ Nᵢ`, m, or `None` when nothing carries load.
+/// allocates: no, blocks: no.
+pub fn total_cop(cops_m: [[f64; 2]; 2], loads_n: [f64; 2]) -> Option<[f64; 2]> {
+    let sum = loads_n[0] + loads_n[1];
+    if sum <= 0.0 {
+        return None;
+    }
+    Some([0, 1].map(|i| (loads_n[0] * cops_m[0][i] + loads_n[1] * cops_m[1][i]) / sum))
+}
+
+/// Corners of a foot's sole on the ground, m, counter-clockwise from the rear inner/outer corner
+/// at `y_min`: `(x_min, y_min), (x_max, y_min), (x_max, y_max), (x_min, y_max)`.
+pub fn sole_corners(sole: &Sole, leg: Leg, ankle_xy_m: [f64; 2]) -> [[f64; 2]; 4] {
+    let [x_min, x_max, y_min, y_max] = sole.bounds(leg);
+    let [ax, ay] = ankle_xy_m;
+    [
+        [ax + x_min, ay + y_min],
+        [ax + x_max, ay + y_min],
+        [ax + x_max, ay + y_max],
+        [ax + x_min, ay + y_max],
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::robot::RobotConfig;
+
+    /// The reference sole made asymmetric (inner ≠ outer), so that side mix-ups show.
+    fn sole() -> Sole {
+        Sole {
+            inner_m: 0.04,
+            outer_m: 0.06,
+            ..RobotConfig::reference().geometry.sole
+        }
+    }
+
+    const ANKLE: [f64; 2] = [0.3, -0.1];
+
+    #[test]
+    fn zero_ankle_torque_puts_the_cop_at_the_ankle_projection() {
+        let c = foot_cop(
+            &sole(),
+            Leg::Right,
+            ANKLE,
+            AnkleTorque::default(),
+            0.1,
+            300.0,
+        );
+        assert_eq!(
+            c,
+            FootCop {
+                cop_m: ANKLE,
+                clamped: false
+            }
+        );
+    }
+
+    #[test]
+    fn unloaded_foot_has_its_cop_at_the_ankle_whatever_the_torque() {
+        let t = AnkleTorque {
+            pitch_nm: 40.0,
+            roll_nm: -10.0,
+        };
+        assert_eq!(
+            foot_cop(&sole(), Leg::Left, ANKLE, t, 0.0, 0.0).cop_m,
+            ANKLE
+        );
+    }
+
+    #[test]
+    fn positive_pitch_torque_moves_the_cop_forward_and_positive_roll_torque_to_minus_y() {
+        let n = 343.35;
+        let c = foot_cop(
+            &sole(),
+            Leg::Left,
+            ANKLE,
+            AnkleTorque {
+                pitch_nm: 10.0,
+                roll_nm: 0.0,
+            },
+            0.0,
+            n,
+        );
+        assert!((c.cop_m[0] - (ANKLE[0] + 10.0 / n)).abs() < 1e-15);
+        assert_eq!(c.cop_m[1], ANKLE[1]);
+        let c = foot_cop(
+            &sole(),
+            Leg::Left,
+            ANKLE,
+            AnkleTorque {
+                pitch_nm: 0.0,
+                roll_nm: 5.0,
+            },
+            0.0,
+            n,
+        );
+        assert_eq!(c.cop_m[0], ANKLE[0]);
+        assert!((c.cop_m[1] - (ANKLE[1] - 5.0 / n)).abs() < 1e-15);
+    }
+
+    #[test]
+    fn cop_offset_times_load_balances_the_ankle_torques_when_not_clamped() {
+        let s = sole();
+        for (pitch, roll, q_roll, n) in [
+            (12.0, -3.0, 0.2, 400.0),
+            (-8.0, 4.0, -0.35, 250.0),
+            (30.0, 0.5, 0.05, 686.7),
+        ] {
+            let c = foot_cop(
+                &s,
+                Leg::Right,
+                ANKLE,
+                AnkleTorque {
+                    pitch_nm: pitch,
+                    roll_nm: roll,
+                },
+                q_roll,
+                n,
+            );
+            assert!(!c.clamped);
+            let (dx, dy) = (c.cop_m[0] - ANKLE[0], c.cop_m[1] - ANKLE[1]);
+            // Moments about the ankle: the pitch axis's world-y part plus N·(dy, −dx) vanish.
+            assert!(
+                (n * dx - pitch * f64::cos(q_roll)).abs() < 1e-12,
+                "pitch balance"
+            );
+            assert!((n * dy + roll).abs() < 1e-12, "roll balance");
+        }
+    }
+
+    #[test]
+    fn cop_is_clamped_to_the_sole_edge() {
+        let s = sole();
+        let n = 100.0;
+        let big = AnkleTorque {
+            pitch_nm: 100.0,
+            roll_nm: 100.0,
+        };
+        let c = foot_cop(&s, Leg::Left, ANKLE, big, 0.0, n);
+        assert!(c.clamped);
+        assert!((c.cop_m[0] - (ANKLE[0] + s.front_m)).abs() < 1e-15);
+        // Positive roll torque pushes to −y: for the left foot that is the inner edge.
+        assert!((c.cop_m[1] - (ANKLE[1] - s.inner_m)).abs() < 1e-15);
+        let c = foot_cop(
+            &s,
+            Leg::Right,
+            ANKLE,
+            AnkleTorque {
+                pitch_nm: -100.0,
+                roll_nm: 100.0,
+            },
+            0.0,
+            n,
+        );
+        assert!((c.cop_m[0] - (ANKLE[0] - s.back_m)).abs() < 1e-15);
+        assert!(
+            (c.cop_m[1] - (ANKLE[1] - s.outer_m)).abs() < 1e-15,
+            "right foot: −y is outer"
+        );
+    }
+
+    #[test]
+    fn load_splits_by_the_com_projection_on_the_ankle_line() {
+        let (l, r) = ([0.0, 0.1], [0.0, -0.1]);
+        let w = 686.7;
+        assert_eq!(normal_loads(w, l, [l, r], [true, true]), [w, 0.0]);
+        assert_eq!(
+            normal_loads(w, [0.05, 0.0], [l, r], [true, true]),
+            [w / 2.0, w / 2.0]
+        );
+        assert_eq!(
+            normal_loads(w, [0.0, -0.3], [l, r], [true, true]),
+            [0.0, w],
+            "clamped beyond the right ankle"
+        );
+        let t = left_share([0.2, 0.05], l, r);
+        assert!((t - 0.75).abs() < 1e-15);
+        // Staggered feet: the projection is along the ankle line, not along y.
+        let t = left_share([0.1, 0.0], [0.1, 0.1], [-0.1, -0.1]);
+        assert!((t - 0.75).abs() < 1e-15, "{t}");
+        assert_eq!(left_share([1.0, 2.0], l, l), 0.5);
+    }
+
+    #[test]
+    fn single_support_carries_the_whole_weight_and_flight_carries_none() {
+        let a = [[0.0, 0.1], [0.0, -0.1]];
+        assert_eq!(
+            normal_loads(700.0, [0.0, -0.1], a, [true, false]),
+            [700.0, 0.0]
+        );
+        assert_eq!(
+            normal_loads(700.0, [0.0, 0.1], a, [false, true]),
+            [0.0, 700.0]
+        );
+        assert_eq!(
+            normal_loads(700.0, [0.0, 0.0], a, [false, false]),
+            [0.0, 0.0]
+        );
+    }
+
+    #[test]
+    fn total_cop_is_the_load_weighted_mean() {
+        let p = total_cop([[0.1, 0.1], [-0.2, -0.1]], [300.0, 100.0]).unwrap();
+        assert!(
+            (p[0] - 0.025).abs() < 1e-15 && (p[1] - 0.05).abs() < 1e-15,
+            "{p:?}"
+        );
+        assert_eq!(total_cop([[0.1, 0.1], [0.0, 0.0]], [0.0, 0.0]), None);
+        assert_eq!(
+            total_cop([[0.1, 0.1], [0.5, 0.5]], [10.0, 0.0]),
+            Some([0.1, 0.1])
+        );
+    }
+
+    #[test]
+    fn sole_corners_span_the_sole_rectangle_counter_clockwise() {
+        let s = sole();
+        let c = sole_corners(&s, Leg::Left, ANKLE);
+        assert_eq!(c[0], [ANKLE[0] - s.back_m, ANKLE[1] - s.inner_m]);
+        assert_eq!(c[2], [ANKLE[0] + s.front_m, ANKLE[1] + s.outer_m]);
+        let area2: f64 = (0..4)
+            .map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1])
+            .sum();
+        assert!(
+            (area2 / 2.0 - (s.front_m + s.back_m) * (s.inner_m + s.outer_m)).abs() < 1e-12,
+            "positive area: CCW"
+        );
+        let r = sole_corners(&s, Leg::Right, ANKLE);
+        assert_eq!(
+            r[0],
+            [ANKLE[0] - s.back_m, ANKLE[1] - s.outer_m],
+            "right foot: −y is outer"
+        );
+    }
+}

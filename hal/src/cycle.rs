@@ -349,3 +349,246 @@ impl<B: CanBus> Hal<B> {
 pub fn joint_states(sample: &JointStateSample) -> &[JointState] {
     &sample.joints[..sample.joint_count as usize]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::{BusError, CanBus};
+    use crate::mit::{MitRanges, Special};
+    use ipc_types::robot::RobotConfig;
+    use std::collections::VecDeque;
+    use std::os::fd::RawFd;
+
+    /// An in-process bus with emulated MIT drivers on it that answer every frame at once.
+    struct FakeBus {
+        host_id: u16,
+        motors: Vec<(u16, MitRanges)>,
+        silent: Vec<u16>,
+        rx: VecDeque<CanFrame>,
+        sent: Vec<CanFrame>,
+        inject: Vec<CanFrame>,
+    }
+
+    impl CanBus for FakeBus {
+        fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+            self.sent.push(*frame);
+            // Junk injected by the test arrives before the replies, as traffic on a shared wire.
+            self.rx.extend(self.inject.drain(..));
+            let id = frame.id as u16;
+            if self.silent.contains(&id) {
+                return Ok(());
+            }
+            if let Some((_, r)) = self.motors.iter().find(|(m, _)| *m == id) {
+                self.rx.push_back(mit::encode_reply(self.host_id, id as u8, 0.25, -0.5, 1.5, r, 8, [0, 0]));
+            }
+            Ok(())
+        }
+        fn try_recv(&mut self) -> Result<Option<CanFrame>, BusError> {
+            Ok(self.rx.pop_front())
+        }
+        fn wait_fd(&self) -> RawFd {
+            -1 // ppoll ignores it and sleeps until the deadline
+        }
+        fn clear_wakeup(&mut self) {}
+        fn interface(&self) -> &str {
+            "fake"
+        }
+    }
+
+    fn hal(robot: &RobotConfig, silent: &[&str]) -> Hal<FakeBus> {
+        let buses = robot
+            .buses
+            .iter()
+            .enumerate()
+            .map(|(b, bus)| FakeBus {
+                host_id: bus.host_id,
+                motors: robot.joints.iter().filter(|j| j.bus == b).map(|j| (j.can_id, MitRanges::from(&j.motor))).collect(),
+                silent: robot.joints.iter().filter(|j| j.bus == b && silent.contains(&j.name.as_str())).map(|j| j.can_id).collect(),
+                rx: VecDeque::new(),
+                sent: Vec::new(),
+                inject: Vec::new(),
+            })
+            .collect();
+        Hal::new(robot, &HalConfig::default(), BusSet::new(buses)).unwrap()
+    }
+
+    fn command(robot: &RobotConfig, seq: u64, kp: f64) -> JointCommandSample {
+        let mut c = JointCommandSample {
+            joint_count: robot.joints.len() as u32,
+            ..Default::default()
+        };
+        c.header.seq = seq;
+        for j in &mut c.joints[..robot.joints.len()] {
+            j.kp_nm_per_rad = kp;
+            j.kd_nm_s_per_rad = 1.0;
+            j.torque_ff_nm = 3.0;
+        }
+        c
+    }
+
+    fn soon() -> u64 {
+        ipc_types::monotonic_ns() + 2_000_000
+    }
+
+    fn decode_last(h: &mut Hal<FakeBus>, robot: &RobotConfig, joint: usize) -> MitCommand {
+        let j = &robot.joints[joint];
+        let f = h.buses_mut().bus_mut(j.bus).sent.iter().rev().find(|f| f.id == u32::from(j.can_id)).copied().unwrap();
+        mit::decode_command(&f, j.can_id, &MitRanges::from(&j.motor)).unwrap()
+    }
+
+    #[test]
+    fn startup_enters_motor_mode_on_every_joint_and_fills_the_first_state() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 2, &r).unwrap();
+        for b in 0..r.buses.len() {
+            let sent = &h.buses_mut().bus_mut(b).sent;
+            assert_eq!(sent.len(), 3);
+            assert!(sent.iter().all(|f| mit::parse_special(f) == Some(Special::EnterMotorMode)));
+        }
+        assert!(joint_states(h.state()).iter().all(|s| s.status() == JointStatus::Fresh));
+    }
+
+    #[test]
+    fn silent_motor_stops_startup_naming_joint_bus_and_can_id() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &["right_knee"]);
+        let e = h.start(1_000_000, 2, &r).unwrap_err().to_string();
+        assert!(e.contains("right_knee") && e.contains("right_lower") && e.contains("vcan3") && e.contains("CAN id 4"), "{e}");
+    }
+
+    #[test]
+    fn replies_are_converted_to_joint_space_with_direction_and_offset() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        for (i, j) in r.joints.iter().enumerate() {
+            let js = s.joints[i];
+            // The fake motor reports 0.25 rad, −0.5 rad/s, 1.5 N·m in motor space (quantised).
+            assert!((js.position_rad - j.direction * (0.25 - j.zero_offset_rad)).abs() < 1e-3, "{}", j.name);
+            assert!((js.velocity_rad_s - j.direction * -0.5).abs() < 0.05, "{}", j.name);
+            assert!((js.torque_nm - j.direction * 1.5).abs() < 0.1, "{}", j.name);
+        }
+        assert_eq!(s.command_seq, 1);
+    }
+
+    #[test]
+    fn one_command_frame_per_joint_on_its_bus_and_id() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        for b in 0..r.buses.len() {
+            h.buses_mut().bus_mut(b).sent.clear();
+        }
+        h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        for (b, _) in r.buses.iter().enumerate() {
+            let mut ids: Vec<u32> = h.buses_mut().bus_mut(b).sent.iter().map(|f| f.id).collect();
+            ids.sort();
+            let mut want: Vec<u32> = r.joints.iter().filter(|j| j.bus == b).map(|j| u32::from(j.can_id)).collect();
+            want.sort();
+            assert_eq!(ids, want);
+        }
+        // Motor-space position carries direction and zero offset: joint 0 rad → offset.
+        let right_roll = r.joints.iter().position(|j| j.name == "right_hip_roll").unwrap();
+        let m = decode_last(&mut h, &r, right_roll);
+        assert!((m.position_rad - 0.05).abs() < 1e-3, "{m:?}");
+        assert!((m.torque_nm + 3.0).abs() < 0.05, "direction −1 flips torque: {m:?}");
+    }
+
+    #[test]
+    fn watchdog_commands_damping_after_three_missed_ticks() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        assert!(!h.damping());
+        for missed in 1..=2 {
+            let s = *h.cycle(None, soon());
+            assert_eq!(s.hal_flags & hal_flags::DAMPING, 0, "still holding after {missed} missed");
+            assert!(decode_last(&mut h, &r, 0).kp_nm_per_rad > 9.0, "the last command is held");
+        }
+        let s = *h.cycle(None, soon());
+        assert_ne!(s.hal_flags & hal_flags::DAMPING, 0);
+        assert_eq!(s.counters.watchdog_trips, 1);
+        for j in 0..r.joints.len() {
+            let m = decode_last(&mut h, &r, j);
+            assert_eq!(m.kp_nm_per_rad, 0.0, "joint {j}");
+            assert!((m.kd_nm_s_per_rad - 2.0).abs() < 0.01, "joint {j}: {m:?}");
+            assert!(m.torque_nm.abs() < 0.1, "joint {j}: {m:?}");
+        }
+        // A fresh command ends the damping.
+        let s = *h.cycle(Some(&command(&r, 2, 10.0)), soon());
+        assert_eq!(s.hal_flags & hal_flags::DAMPING, 0);
+        assert_eq!(s.counters.watchdog_trips, 1);
+    }
+
+    #[test]
+    fn commands_are_limited_whatever_the_controller_sends() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        let mut c = command(&r, 1, 10.0);
+        c.joints[0].position_rad = 3.0; // left hip yaw limit 0.5
+        c.joints[0].torque_ff_nm = 500.0; // AK80-9 / cap 18
+        c.joints[1].torque_ff_nm = f64::NAN;
+        let s = *h.cycle(Some(&c), soon());
+        assert_ne!(s.hal_flags & hal_flags::LIMITED, 0);
+        let m0 = decode_last(&mut h, &r, 0);
+        assert!((m0.position_rad - 0.5).abs() < 1e-3 && (m0.torque_nm - 18.0).abs() < 0.02, "{m0:?}");
+        let m1 = decode_last(&mut h, &r, 1);
+        assert_eq!(m1.kp_nm_per_rad, 0.0, "non-finite command is treated as missing: damping");
+    }
+
+    #[test]
+    fn missing_reply_marks_the_joint_stale_and_is_counted() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let bus = r.joints[knee].bus;
+        h.buses_mut().bus_mut(bus).silent.push(r.joints[knee].can_id);
+        let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        assert_eq!(s.joints[knee].status(), JointStatus::Stale);
+        assert_eq!(s.counters.stale_replies, 1);
+        assert_eq!(joint_states(&s).iter().filter(|j| j.status() == JointStatus::Fresh).count(), 11);
+    }
+
+    #[test]
+    fn malformed_and_unknown_frames_are_counted_and_dropped() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        let junk = vec![
+            CanFrame::new(0, &[1, 2, 3]).unwrap(),                     // host id, too short: malformed
+            CanFrame::new(0, &[77, 0, 0, 0, 0, 0, 0, 0]).unwrap(),     // unknown motor id 77
+            CanFrame::new(0x123, &[1, 0, 0, 0, 0, 0, 0, 0]).unwrap(),  // not addressed to the host
+            CanFrame { id: 0x1234_5678, len: 8, data: [0; 8], extended: true, rtr: false },
+        ];
+        h.buses_mut().bus_mut(0).inject = junk;
+        let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        assert_eq!(s.counters.frames_malformed, 1);
+        assert_eq!(s.counters.frames_unknown, 3);
+        assert!(joint_states(&s).iter().all(|j| j.status() == JointStatus::Fresh));
+    }
+
+    #[test]
+    fn shutdown_damps_then_leaves_motor_mode() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        h.shutdown(1_000_000);
+        for b in 0..r.buses.len() {
+            let sent = &h.buses_mut().bus_mut(b).sent;
+            let tail = &sent[sent.len() - 6..];
+            for f in &tail[..3] {
+                let j = r.joints.iter().find(|j| j.bus == b && u32::from(j.can_id) == f.id).unwrap();
+                let m = mit::decode_command(f, j.can_id, &MitRanges::from(&j.motor)).unwrap();
+                assert_eq!(m.kp_nm_per_rad, 0.0);
+                assert!(m.kd_nm_s_per_rad > 1.9);
+            }
+            assert!(tail[3..].iter().all(|f| mit::parse_special(f) == Some(Special::ExitMotorMode)));
+        }
+    }
+}

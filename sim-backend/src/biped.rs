@@ -25,7 +25,7 @@ use crate::contact::{self, AnkleTorque, FootCop};
 use crate::kinematics::{self, LegAngles};
 use crate::lipm::{self, Lipm, LipmError, LipmState};
 pub use crate::servo::JointCommandJs;
-use crate::servo::{self, DEFAULT_LIMP_TIMEOUT_S, Driver, ServoParams, ServoState};
+use crate::servo::{self, DEFAULT_LIMP_TIMEOUT_S, Driver, DriverMode, ServoParams, ServoState};
 use ipc_types::robot::{ConfigError, Geometry, JointKind, Leg, RobotConfig, parse_section};
 use nalgebra::Vector3;
 use serde::Deserialize;
@@ -130,8 +130,8 @@ pub struct FootTruth {
     pub cop_m: [f64; 2],
     /// True when the ankle torque asked for a CoP beyond the sole (the foot would tip).
     pub cop_clamped: bool,
-    /// Normal load, N.
-    pub normal_n: f64,
+    /// Normal force, N.
+    pub normal_force_n: f64,
     /// In contact with the ground.
     pub in_contact: bool,
 }
@@ -143,8 +143,8 @@ pub struct Truth {
     pub time_s: f64,
     /// CoM position, world, m (z is the fixed LIPM height).
     pub com_m: [f64; 3],
-    /// CoM velocity, world, m/s.
-    pub com_vel_m_s: [f64; 3],
+    /// Horizontal CoM velocity, world x, y, m/s (the height is fixed).
+    pub com_vel_m_s: [f64; 2],
     /// Total CoP (ZMP) of the last substep, world x, y, m.
     pub cop_m: [f64; 2],
     /// Feet, indexed by `Leg as usize`.
@@ -153,6 +153,8 @@ pub struct Truth {
     pub fell: bool,
     /// When it fell, s.
     pub fell_at_s: Option<f64>,
+    /// Joints whose driver is limp because its watchdog ran out after a command.
+    pub limp_joints: u32,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -310,17 +312,22 @@ impl BipedModel {
             ankle_m: [f.ankle_m.x, f.ankle_m.y, f.ankle_m.z],
             cop_m: f.cop.cop_m,
             cop_clamped: f.cop.clamped,
-            normal_n: f.normal_n,
+            normal_force_n: f.normal_n,
             in_contact: f.in_contact,
         };
         Truth {
             time_s: self.time_s,
             com_m: [self.com.pos_m[0], self.com.pos_m[1], h],
-            com_vel_m_s: [self.com.vel_m_s[0], self.com.vel_m_s[1], 0.0],
+            com_vel_m_s: self.com.vel_m_s,
             cop_m: self.cop_m,
             feet: [foot(&self.feet[0]), foot(&self.feet[1])],
             fell: self.fell_at_s.is_some(),
             fell_at_s: self.fell_at_s,
+            limp_joints: self
+                .joints
+                .iter()
+                .filter(|j| j.driver.mode() == DriverMode::TimedOut)
+                .count() as u32,
         }
     }
 
@@ -651,9 +658,9 @@ mod tests {
             );
             let w = 70.0 * 9.81;
             let left = (offset[1] + 0.1) / 0.2;
-            assert!((t.feet[0].normal_n - left * w).abs() < 1e-9, "{t:?}");
+            assert!((t.feet[0].normal_force_n - left * w).abs() < 1e-9, "{t:?}");
             assert!(
-                (t.feet[1].normal_n - (1.0 - left) * w).abs() < 1e-9,
+                (t.feet[1].normal_force_n - (1.0 - left) * w).abs() < 1e-9,
                 "{t:?}"
             );
             assert!((t.time_s - 2.0).abs() < 1e-9);
@@ -723,7 +730,7 @@ mod tests {
         let t = m.truth();
         assert_eq!(t.fell_at_s, at.fell_at_s);
         assert_eq!(t.com_m, at.com_m);
-        assert_eq!(t.com_vel_m_s, [0.0; 3]);
+        assert_eq!(t.com_vel_m_s, [0.0; 2]);
         assert!((t.time_s - at.time_s - 0.1).abs() < 1e-9);
         assert_eq!(
             m.joint_reading(knee).2,
@@ -778,7 +785,7 @@ mod tests {
                 "{leg:?}: {:?} vs {foot:?}",
                 t.feet[i].cop_m
             );
-            assert!((t.feet[i].normal_n - n[i]).abs() < 1e-9);
+            assert!((t.feet[i].normal_force_n - n[i]).abs() < 1e-9);
             for k in 0..2 {
                 p[k] += n[i] * foot[k] / (m_kg * grav);
             }
@@ -910,10 +917,16 @@ mod tests {
             !m.is_limp(pitch[0]),
             "a special frame restarted the watchdog"
         );
+        assert_eq!(m.truth().limp_joints, 0);
         for _ in 0..2 {
             m.step(DT, [0.0; 2]).unwrap();
         }
         assert!(m.is_limp(pitch[0]) && m.is_limp(pitch[1]));
+        assert_eq!(
+            m.truth().limp_joints,
+            2,
+            "only the commanded joints count as timed out"
+        );
         m.step(DT, [0.0; 2]).unwrap();
         let t = m.truth();
         assert_eq!(m.joint_reading(pitch[0]).2, 0.0, "limp: no torque");
@@ -939,7 +952,7 @@ mod tests {
         m.step(DT, [0.0; 2]).unwrap();
         let t = m.truth();
         assert!(!t.feet[1].in_contact && t.feet[0].in_contact, "{t:?}");
-        assert!((t.feet[0].normal_n - g.mass_kg * g.gravity_m_s2).abs() < 1e-9);
+        assert!((t.feet[0].normal_force_n - g.mass_kg * g.gravity_m_s2).abs() < 1e-9);
         for _ in 0..500 {
             command(&mut m, &up);
             m.step(DT, [0.0; 2]).unwrap();

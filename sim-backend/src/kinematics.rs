@@ -66,6 +66,9 @@ pub enum IkError {
         /// Ankle height minus hip height, m.
         dz_m: f64,
     },
+    /// The target is NaN or infinite.
+    #[error("ankle target is not finite")]
+    NonFinite,
 }
 
 /// Rotation about x by `a` rad.
@@ -118,6 +121,9 @@ pub fn flat_foot_ik(
     ankle_m: &Vector3<f64>,
 ) -> Result<LegAngles, IkError> {
     let d = ankle_m - hip_position(geometry, leg);
+    if !d.iter().all(|v| v.is_finite()) {
+        return Err(IkError::NonFinite);
+    }
     if d.z >= 0.0 {
         return Err(IkError::NotBelowHip { dz_m: d.z });
     }
@@ -232,6 +238,8 @@ mod tests {
             flat_foot_ik(&g, Leg::Left, &above),
             Err(IkError::NotBelowHip { .. })
         ));
+        let nan = Vector3::new(f64::NAN, 0.0, -0.5);
+        assert_eq!(flat_foot_ik(&g, Leg::Left, &nan), Err(IkError::NonFinite));
     }
 
     #[test]

@@ -29,13 +29,24 @@ pub fn mit_torque(cmd: &JointCommandJs, q_rad: f64, qd_rad_s: f64, torque_max_nm
     raw.clamp(-torque_max_nm, torque_max_nm)
 }
 
+/// Whether a driver holds a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DriverMode {
+    /// No command received yet: zero gains and torque (limp).
+    Idle,
+    /// Applying the last command.
+    Active,
+    /// The watchdog ran out after a command: kp, kd and τ_ff zeroed (limp).
+    TimedOut,
+}
+
 /// One joint driver: the command it holds and its watchdog.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Driver {
     timeout_s: f64,
     command: JointCommandJs,
     since_frame_s: f64,
-    limp: bool,
+    mode: DriverMode,
 }
 
 impl Driver {
@@ -45,14 +56,14 @@ impl Driver {
             timeout_s,
             command: JointCommandJs::default(),
             since_frame_s: 0.0,
-            limp: true,
+            mode: DriverMode::Idle,
         }
     }
 
     /// A command frame arrived: hold `cmd` and restart the watchdog. allocates: no, blocks: no.
     pub fn receive_command(&mut self, cmd: JointCommandJs) {
         self.command = cmd;
-        self.limp = false;
+        self.mode = DriverMode::Active;
         self.since_frame_s = 0.0;
     }
 
@@ -66,8 +77,8 @@ impl Driver {
     /// allocates: no, blocks: no.
     pub fn advance(&mut self, dt_s: f64) {
         self.since_frame_s += dt_s;
-        if self.since_frame_s >= self.timeout_s && !self.limp {
-            self.limp = true;
+        if self.since_frame_s >= self.timeout_s && self.mode == DriverMode::Active {
+            self.mode = DriverMode::TimedOut;
             self.command.kp_nm_per_rad = 0.0;
             self.command.kd_nm_s_per_rad = 0.0;
             self.command.torque_ff_nm = 0.0;
@@ -79,9 +90,14 @@ impl Driver {
         &self.command
     }
 
+    /// Whether the driver holds a command, never had one, or timed out.
+    pub fn mode(&self) -> DriverMode {
+        self.mode
+    }
+
     /// True when the driver holds no command: never commanded, or timed out since the last one.
     pub fn is_limp(&self) -> bool {
-        self.limp
+        self.mode != DriverMode::Active
     }
 
     /// Time since the last frame, s.
@@ -334,6 +350,7 @@ mod tests {
     fn driver_goes_limp_after_the_timeout_and_a_command_restores_it() {
         let mut d = Driver::new(DEFAULT_LIMP_TIMEOUT_S);
         assert!(d.is_limp(), "nothing commanded yet");
+        assert_eq!(d.mode(), DriverMode::Idle);
         let cmd = JointCommandJs {
             position_rad: 1.0,
             velocity_rad_s: 0.5,
@@ -349,6 +366,7 @@ mod tests {
         assert_eq!(*d.command(), cmd);
         d.advance(H);
         assert!(d.is_limp(), "25 ms without a frame");
+        assert_eq!(d.mode(), DriverMode::TimedOut);
         let c = d.command();
         assert_eq!(
             (c.kp_nm_per_rad, c.kd_nm_s_per_rad, c.torque_ff_nm),

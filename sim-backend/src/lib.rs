@@ -9,4 +9,5 @@ pub mod contact;
 pub mod disturbance;
 pub mod kinematics;
 pub mod lipm;
+pub mod run;
 pub mod servo;

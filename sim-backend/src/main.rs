@@ -31,22 +31,27 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     ipc_types::process::install_termination_handler();
     let args = Args::parse();
     let robot = ipc_types::robot::RobotConfig::load(args.config.as_deref())?;
+    // Gaussian pushes draw one sample per control period.
+    let period_s = 1.0 / keel_hal::config::HalConfig::from_robot(&robot)?.rate_hz;
     let scenario = match &args.scenario {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            Some(Scenario::from_toml(&text, &p.display().to_string())?)
-        }
+        Some(p) => Some(Scenario::load(p, period_s)?),
         None => None,
     };
     let opts = PlantOptions {
         instance: args.instance,
-        clock: if args.lockstep { Clock::Lockstep } else { Clock::RealTime },
+        clock: if args.lockstep {
+            Clock::Lockstep
+        } else {
+            Clock::RealTime
+        },
         duration_s: args.duration,
         scenario,
         frame_log: args.frame_log,

@@ -8,6 +8,8 @@
 
 use crate::biped::{BipedModel, JointCommandJs, PlantParams};
 use crate::disturbance::Scenario;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::ipc;
 use ipc_types::robot::RobotConfig;
 use ipc_types::services as svc;
 use ipc_types::{FootTruth, Header, MAX_JOINTS, PlantTruth, process};
@@ -70,9 +72,11 @@ struct Driver {
 /// Runs the plant until a termination signal.
 pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
     let params = PlantParams::from_robot(robot)?;
-    let mut model = BipedModel::new(robot, &params);
-    let period_s = 1.0 / params.rate_hz;
-    let period_ns = (1e9 / params.rate_hz).round() as u64;
+    let mut model = BipedModel::new(robot, &params)?;
+    // The plant steps at the control rate the hal cycles at: one period per command set.
+    let rate_hz = keel_hal::config::HalConfig::from_robot(robot)?.rate_hz;
+    let period_s = 1.0 / rate_hz;
+    let period_ns = (1e9 / rate_hz).round() as u64;
 
     let mut buses = Vec::with_capacity(robot.buses.len());
     for b in &robot.buses {
@@ -103,7 +107,10 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
     let mut log = match &opts.frame_log {
         Some(p) => {
             let mut w = std::io::BufWriter::new(std::fs::File::create(p)?);
-            writeln!(w, "mono_ns,sim_time_s,joint,kp,kd,position_rad,velocity_rad_s,torque_nm")?;
+            writeln!(
+                w,
+                "mono_ns,sim_time_s,joint,kp,kd,position_rad,velocity_rad_s,torque_nm"
+            )?;
             Some(w)
         }
         None => None,
@@ -112,63 +119,19 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
     let n = robot.joints.len();
     let mut got = [false; MAX_JOINTS];
     let mut last_cmd = [JointCommandJs::default(); MAX_JOINTS];
-    let mut seq = 0u64;
-    let mut periods = 0u64;
-    let mut command_frames = 0u64;
-    let mut damping_periods = 0u64;
-    let mut sim_time = 0.0f64;
-    let mut f_ext = [0.0f64; 2];
+    let mut sim = SimClock::default();
     let mut next_step = ipc_types::monotonic_ns() + period_ns;
     let frozen = |t: f64| opts.duration_s.is_some_and(|d| t >= d - 1e-9);
-
-    let mut publish = |model: &BipedModel, sim_time: f64, periods: u64, f_ext: [f64; 2], command_frames: u64, damping_periods: u64, seq: &mut u64| {
-        *seq += 1;
-        let t = model.truth();
-        let mut feet = [FootTruth::default(); 2];
-        for (k, f) in feet.iter_mut().enumerate() {
-            let ft = &t.feet[k];
-            *f = FootTruth {
-                ankle_m: ft.ankle_m,
-                cop_m: ft.cop_m,
-                normal_force_n: ft.normal_force_n,
-                in_contact: u8::from(ft.in_contact),
-                reserved: [0; 7],
-            };
-        }
-        svc::publish(
-            &truth_pub,
-            PlantTruth {
-                header: Header { seq: *seq, stamp_ns: ipc_types::monotonic_ns() },
-                sim_time_s: sim_time,
-                periods,
-                com_m: t.com_m,
-                com_vel_m_s: t.com_vel_m_s,
-                cop_m: t.cop_m,
-                external_force_n: f_ext,
-                feet,
-                fell: u8::from(t.fell),
-                reserved: [0; 7],
-                fell_at_s: t.fell_at_s.unwrap_or(0.0),
-                command_frames,
-                damping_periods,
-                limp_joints: t.limp_joints,
-                reserved2: 0,
-            },
-        );
-    };
-    publish(&model, sim_time, periods, f_ext, command_frames, damping_periods, &mut seq);
+    publish_truth(&truth_pub, &model, &mut sim);
 
     while !process::terminate_requested() {
         // Checked before reading so that a flooded bus cannot hold simulated time still.
         if opts.clock == Clock::RealTime && ipc_types::monotonic_ns() >= next_step {
-            if !frozen(sim_time) {
-                step(&mut model, &mut sim_time, &mut periods, &mut f_ext, period_s, opts);
-                if is_damping(&last_cmd[..n]) {
-                    damping_periods += 1;
-                }
+            if !frozen(sim.time_s) {
+                sim.step(&mut model, period_s, opts.scenario.as_ref(), &last_cmd[..n]);
             }
             got = [false; MAX_JOINTS];
-            publish(&model, sim_time, periods, f_ext, command_frames, damping_periods, &mut seq);
+            publish_truth(&truth_pub, &model, &mut sim);
             next_step += period_ns;
             let now = ipc_types::monotonic_ns();
             if next_step + 10 * period_ns < now {
@@ -181,86 +144,86 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
             Clock::RealTime => next_step,
             Clock::Lockstep => ipc_types::monotonic_ns() + 100_000_000,
         };
-        match buses.recv_until(deadline) {
-            Ok(Some((bus, frame))) => {
-                let Some(id) = frame.standard_id() else { continue };
-                let slot = joint_of[bus][usize::from(id & 0x7FF)];
-                if slot == 0 {
-                    continue; // not addressed to any emulated driver (e.g. another motor's reply)
+        let (bus, frame) = match buses.recv_until(deadline) {
+            Ok(Some(x)) => x,
+            Ok(None) => continue,
+            Err(_) => {
+                std::thread::yield_now();
+                continue;
+            }
+        };
+        let Some(id) = frame.standard_id() else {
+            continue;
+        };
+        let slot = joint_of[bus][usize::from(id)];
+        if slot == 0 {
+            continue; // not addressed to any emulated driver (e.g. another motor's reply)
+        }
+        let j = usize::from(slot - 1);
+        let d = &mut drivers[j];
+        model.mark_frame(j);
+        if let Some(s) = mit::parse_special(&frame) {
+            match s {
+                Special::EnterMotorMode => d.motor_mode = true,
+                Special::ExitMotorMode => {
+                    d.motor_mode = false;
+                    model.set_command(j, JointCommandJs::default());
                 }
-                let j = usize::from(slot - 1);
-                let d = &mut drivers[j];
-                model.mark_frame(j);
-                if let Some(s) = mit::parse_special(&frame) {
-                    match s {
-                        Special::EnterMotorMode => d.motor_mode = true,
-                        Special::ExitMotorMode => {
-                            d.motor_mode = false;
-                            model.set_command(j, JointCommandJs::default());
-                        }
-                        Special::SetZero => {
-                            let (q, _, _) = model.joint_reading(j);
-                            d.zero_offset_rad = -d.direction * q;
-                        }
-                    }
-                } else if let Ok(c) = mit::decode_command(&frame, d.can_id, &d.ranges) {
-                    let js = JointCommandJs {
-                        position_rad: d.direction * (c.position_rad - d.zero_offset_rad),
-                        velocity_rad_s: d.direction * c.velocity_rad_s,
-                        kp_nm_per_rad: c.kp_nm_per_rad,
-                        kd_nm_s_per_rad: c.kd_nm_s_per_rad,
-                        torque_ff_nm: d.direction * c.torque_nm,
-                    };
-                    command_frames += 1;
-                    if d.motor_mode {
-                        model.set_command(j, js);
-                        last_cmd[j] = js;
-                    }
-                    got[j] = true;
-                    if let Some(w) = log.as_mut() {
-                        let _ = writeln!(
-                            w,
-                            "{},{:.6},{},{},{},{},{},{}",
-                            ipc_types::monotonic_ns(),
-                            sim_time,
-                            j,
-                            js.kp_nm_per_rad,
-                            js.kd_nm_s_per_rad,
-                            js.position_rad,
-                            js.velocity_rad_s,
-                            js.torque_ff_nm
-                        );
-                    }
-                } else {
-                    continue; // malformed: a real driver ignores it
-                }
-                let (q, qd, tau) = model.joint_reading(j);
-                let reply = mit::encode_reply(
-                    d.host_id,
-                    d.can_id as u8,
-                    d.direction * q + d.zero_offset_rad,
-                    d.direction * qd,
-                    d.direction * tau,
-                    &d.ranges,
-                    d.reply_bytes,
-                    [40, 0], // 40 °C, no error
-                );
-                let _ = buses.send(bus, &reply);
-                let complete = got[..n].iter().all(|g| *g);
-                if opts.clock == Clock::Lockstep && complete && !frozen(sim_time) {
-                    step(&mut model, &mut sim_time, &mut periods, &mut f_ext, period_s, opts);
-                    if is_damping(&last_cmd[..n]) {
-                        damping_periods += 1;
-                    }
-                    got = [false; MAX_JOINTS];
-                    publish(&model, sim_time, periods, f_ext, command_frames, damping_periods, &mut seq);
-                } else if opts.clock == Clock::Lockstep && complete {
-                    got = [false; MAX_JOINTS];
-                    publish(&model, sim_time, periods, f_ext, command_frames, damping_periods, &mut seq);
+                Special::SetZero => {
+                    // The driver's reading becomes 0 here: m = d·q + o' = 0.
+                    let (q, _, _) = model.joint_reading(j);
+                    d.zero_offset_rad = -d.direction * q;
                 }
             }
-            Ok(None) => {}
-            Err(_) => std::thread::yield_now(),
+        } else if let Ok(c) = mit::decode_command(&frame, d.can_id, &d.ranges) {
+            let js = JointCommandJs {
+                position_rad: d.direction * (c.position_rad - d.zero_offset_rad),
+                velocity_rad_s: d.direction * c.velocity_rad_s,
+                kp_nm_per_rad: c.kp_nm_per_rad,
+                kd_nm_s_per_rad: c.kd_nm_s_per_rad,
+                torque_ff_nm: d.direction * c.torque_nm,
+            };
+            sim.command_frames += 1;
+            if d.motor_mode {
+                model.set_command(j, js);
+                last_cmd[j] = js;
+            }
+            got[j] = true;
+            if let Some(w) = log.as_mut() {
+                let _ = writeln!(
+                    w,
+                    "{},{:.6},{},{},{},{},{},{}",
+                    ipc_types::monotonic_ns(),
+                    sim.time_s,
+                    j,
+                    js.kp_nm_per_rad,
+                    js.kd_nm_s_per_rad,
+                    js.position_rad,
+                    js.velocity_rad_s,
+                    js.torque_ff_nm
+                );
+            }
+        } else {
+            continue; // malformed: a real driver ignores it
+        }
+        let (q, qd, tau) = model.joint_reading(j);
+        let reply = mit::encode_reply(
+            d.host_id,
+            d.can_id as u8,
+            d.direction * q + d.zero_offset_rad,
+            d.direction * qd,
+            d.direction * tau,
+            &d.ranges,
+            d.reply_bytes,
+            [40, 0], // 40 °C, no error
+        );
+        let _ = buses.send(bus, &reply);
+        if opts.clock == Clock::Lockstep && got[..n].iter().all(|g| *g) {
+            if !frozen(sim.time_s) {
+                sim.step(&mut model, period_s, opts.scenario.as_ref(), &last_cmd[..n]);
+            }
+            got = [false; MAX_JOINTS];
+            publish_truth(&truth_pub, &model, &mut sim);
         }
     }
     if let Some(mut w) = log {
@@ -269,14 +232,83 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
     Ok(())
 }
 
-fn step(model: &mut BipedModel, sim_time: &mut f64, periods: &mut u64, f_ext: &mut [f64; 2], period_s: f64, opts: &PlantOptions) {
-    *f_ext = opts.scenario.as_ref().map(|s| s.force_at(*sim_time)).unwrap_or([0.0, 0.0]);
-    model.step(period_s, *f_ext);
-    *periods += 1;
-    *sim_time = *periods as f64 * period_s;
+/// Simulated time and the counters published with the truth.
+#[derive(Debug, Default)]
+struct SimClock {
+    seq: u64,
+    periods: u64,
+    time_s: f64,
+    f_ext: [f64; 2],
+    command_frames: u64,
+    damping_periods: u64,
+}
+
+impl SimClock {
+    fn step(
+        &mut self,
+        model: &mut BipedModel,
+        period_s: f64,
+        scenario: Option<&Scenario>,
+        cmds: &[JointCommandJs],
+    ) {
+        self.f_ext = scenario
+            .map(|s| s.force_at(self.time_s))
+            .unwrap_or([0.0, 0.0]);
+        // A LIPM error means a non-finite state, which only a broken model produces: the body
+        // then stops moving, and the truth stream shows it.
+        let _ = model.step(period_s, self.f_ext);
+        self.periods += 1;
+        self.time_s = self.periods as f64 * period_s;
+        if is_damping(cmds) {
+            self.damping_periods += 1;
+        }
+    }
+}
+
+fn publish_truth(
+    publisher: &Publisher<ipc::Service, PlantTruth, ()>,
+    model: &BipedModel,
+    sim: &mut SimClock,
+) {
+    sim.seq += 1;
+    let t = model.truth();
+    let mut feet = [FootTruth::default(); 2];
+    for (f, ft) in feet.iter_mut().zip(&t.feet) {
+        *f = FootTruth {
+            ankle_m: ft.ankle_m,
+            cop_m: ft.cop_m,
+            normal_force_n: ft.normal_force_n,
+            in_contact: u8::from(ft.in_contact),
+            reserved: [0; 7],
+        };
+    }
+    svc::publish(
+        publisher,
+        PlantTruth {
+            header: Header {
+                seq: sim.seq,
+                stamp_ns: ipc_types::monotonic_ns(),
+            },
+            sim_time_s: sim.time_s,
+            periods: sim.periods,
+            com_m: t.com_m,
+            com_vel_m_s: t.com_vel_m_s,
+            cop_m: t.cop_m,
+            external_force_n: sim.f_ext,
+            feet,
+            fell: u8::from(t.fell),
+            reserved: [0; 7],
+            fell_at_s: t.fell_at_s.unwrap_or(0.0),
+            command_frames: sim.command_frames,
+            damping_periods: sim.damping_periods,
+            limp_joints: t.limp_joints,
+            reserved2: 0,
+        },
+    );
 }
 
 /// Every joint commanded to damping: kp = 0, kd > 0, τ within one torque quantisation step of 0.
 fn is_damping(cmds: &[JointCommandJs]) -> bool {
-    cmds.iter().all(|c| c.kp_nm_per_rad == 0.0 && c.kd_nm_s_per_rad > 0.0 && c.torque_ff_nm.abs() < 0.1)
+    cmds.iter()
+        .all(|c| c.kp_nm_per_rad == 0.0 && c.kd_nm_s_per_rad > 0.0 && c.torque_ff_nm.abs() < 0.1)
 }

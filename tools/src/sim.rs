@@ -270,11 +270,12 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         None if demo => Some(DEMO_SCENARIO_TOML.to_string()),
         None => None,
     };
+    let scenario_origin = args.scenario.as_ref().map(|p| p.display().to_string()).unwrap_or("<embedded demo scenario>".into());
     let pushes: Vec<(f64, f64)> = match &scenario_text {
-        Some(t) => keel_plant::disturbance::Scenario::from_toml(t, "scenario")?
-            .windows(duration)
-            .into_iter()
-            .map(|w| (w.start_s, w.end_s))
+        Some(t) => keel_plant::disturbance::Scenario::from_toml(t, &scenario_origin, 1e-3)?
+            .pushes()
+            .iter()
+            .map(|p| (p.start_s, p.end_s.min(duration)))
             .collect(),
         None => Vec::new(),
     };

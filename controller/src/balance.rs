@@ -17,6 +17,7 @@ use crate::kinematics::rot_z;
 use crate::lipm::{Lipm, LipmError, capture_point};
 use crate::lqr::{Lqr, LqrError, dlqr};
 use crate::support::{ConvexPolygon, FootPlacement};
+use ipc_types::process::RealtimeConfig;
 use ipc_types::robot::{ConfigError, JointKind, Leg, RobotConfig, parse_section};
 use ipc_types::{ControllerTelemetry, JointCommand, JointStateSample, MAX_JOINTS};
 use nalgebra::{Matrix1, Matrix2, Vector3};
@@ -97,7 +98,7 @@ pub enum VelocitySource {
 }
 
 /// The `[controller]` section of the robot description.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct BalanceParams {
     /// Control rate, Hz; the LQR gain is designed for this period. Default 1000.
@@ -122,6 +123,12 @@ pub struct BalanceParams {
     pub rest_offset_m: [f64; 2],
     /// Stance PD gains.
     pub stance_gains: StanceGains,
+    /// Real-time settings of the tick thread (applied by the loop, not by this library).
+    /// Default SCHED_FIFO 75 (below the hal's 80, so the bus cycle preempts the controller on a
+    /// shared core), memory locked, no pinning. A `[controller.realtime]` table replaces this
+    /// default as a whole: keys it leaves out take [`RealtimeConfig`]'s own defaults (0, false,
+    /// none), as in the hal's section.
+    pub realtime: RealtimeConfig,
 }
 
 impl Default for BalanceParams {
@@ -137,6 +144,11 @@ impl Default for BalanceParams {
             cop_margin_m: 0.02,
             rest_offset_m: [0.0, 0.0],
             stance_gains: StanceGains::default(),
+            realtime: RealtimeConfig {
+                fifo_priority: 75,
+                lock_memory: true,
+                cpu: None,
+            },
         }
     }
 }
@@ -181,6 +193,15 @@ impl BalanceParams {
             return Err(err(
                 "q_position",
                 "must be > 0: without it the CoM position drifts".into(),
+            ));
+        }
+        if !(0..=99).contains(&self.realtime.fifo_priority) {
+            return Err(err(
+                "realtime.fifo_priority",
+                format!(
+                    "must lie in 0..=99 (0: default scheduler), got {}",
+                    self.realtime.fifo_priority
+                ),
             ));
         }
         if self.stale_ticks == 0 {
@@ -369,7 +390,7 @@ pub fn load_split(c: [f64; 2], ankle_left: [f64; 2], ankle_right: [f64; 2]) -> f
         ankle_left[1] - ankle_right[1],
     ];
     let len2 = d[0] * d[0] + d[1] * d[1];
-    if !(len2 > 1e-12) {
+    if len2.is_nan() || len2 <= 1e-12 {
         return 0.5;
     }
     (((c[0] - ankle_right[0]) * d[0] + (c[1] - ankle_right[1]) * d[1]) / len2).clamp(0.0, 1.0)
@@ -450,7 +471,7 @@ impl BalanceController {
             }
         });
         Ok(Self {
-            params: *params,
+            params: params.clone(),
             estimator: StanceEstimator::new(robot),
             filter: VelocityFilter::new(params.velocity_cutoff_hz).map_err(|e| ConfigError {
                 origin: robot.origin.clone(),

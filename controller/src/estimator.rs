@@ -6,7 +6,7 @@
 //! projections, z up, x along the mean heading of the feet. Both feet are assumed flat on the
 //! ground with the same yaw, so the mean sole normal seen from the pelvis gives the pelvis tilt
 //! (exactly zero for the upright LIPM pelvis). [`VelocityFilter`] is an alpha-beta tracker whose
-//! poles are those of a critically-to-Butterworth damped second-order low-pass: it follows a ramp
+//! poles are those of a second-order Butterworth low-pass (ζ = 1/√2): it follows a ramp
 //! with zero steady-state error and attenuates the noise that differentiating FK positions at
 //! 1 kHz would amplify.
 
@@ -90,9 +90,9 @@ impl<const N: usize> VelocityFilter<N> {
             return self.velocity;
         }
         let (alpha, beta) = self.gains(dt_s);
-        for i in 0..N {
+        for (i, &zi) in z.iter().enumerate() {
             let predicted = self.position[i] + dt_s * self.velocity[i];
-            let r = z[i] - predicted;
+            let r = zi - predicted;
             self.position[i] = predicted + alpha * r;
             self.velocity[i] += beta / dt_s * r;
         }
@@ -330,6 +330,36 @@ mod tests {
         assert!(worst < 0.01 * 0.02 * w, "worst deviation {worst} m/s");
     }
 
+    /// Velocity amplitude ratio (estimate / truth) in steady state for a sinusoid at `f_hz`.
+    fn velocity_gain_at(cutoff_hz: f64, f_hz: f64) -> f64 {
+        let dt = 0.001;
+        let w = 2.0 * std::f64::consts::PI * f_hz;
+        let mut f = VelocityFilter::<1>::new(cutoff_hz).unwrap();
+        let mut peak: f64 = 0.0;
+        let n = (4.0 / f_hz / dt) as usize + 2000;
+        for k in 0..n {
+            let v = f.update(&[(w * k as f64 * dt).sin()], dt)[0];
+            if k > n / 2 {
+                peak = peak.max(v.abs());
+            }
+        }
+        peak / w
+    }
+
+    #[test]
+    fn velocity_filter_is_3_db_down_at_its_cutoff() {
+        // A second-order Butterworth low-pass after the differentiator: |H| = 1/√2 at the
+        // cutoff, 1/√(1 + (f/fc)⁴) elsewhere.
+        for (fc, f) in [(15.0f64, 15.0f64), (15.0, 30.0), (5.0, 5.0), (20.0, 10.0)] {
+            let expected = 1.0 / (1.0 + (f / fc).powi(4)).sqrt();
+            let got = velocity_gain_at(fc, f);
+            assert!(
+                (got - expected).abs() < 0.01,
+                "fc {fc} Hz, f {f} Hz: {got} vs {expected}"
+            );
+        }
+    }
+
     #[test]
     fn velocity_filter_rejects_bad_cutoffs_and_ignores_bad_samples() {
         assert!(VelocityFilter::<1>::new(0.0).is_err());
@@ -397,8 +427,8 @@ mod tests {
                 "{:?} vs {expect_com:?}",
                 s.com_m
             );
-            for leg in 0..2 {
-                let a = to_support(ankles[leg]);
+            for (leg, &ankle) in ankles.iter().enumerate() {
+                let a = to_support(ankle);
                 assert!(
                     (s.ankle_xy_m[leg][i] - a[i]).abs() < 1e-9,
                     "{:?}",
@@ -412,8 +442,8 @@ mod tests {
         // Heading relative to the pelvis (yawed by −0.05 in the world).
         assert!((s.frame_yaw_rad - 0.15).abs() < 1e-9, "{}", s.frame_yaw_rad);
         assert!(s.foot_yaw_rad.iter().all(|y| y.abs() < 1e-9));
-        for leg in 0..2 {
-            let sole = to_support(ankles[leg]);
+        for (leg, &ankle) in ankles.iter().enumerate() {
+            let sole = to_support(ankle);
             let rel = s.com_rel_sole_m[leg];
             assert!((rel[0] - (expect_com[0] - sole[0])).abs() < 1e-9);
             assert!((rel[1] - (expect_com[1] - sole[1])).abs() < 1e-9);

@@ -49,7 +49,7 @@ pub fn yaw_of(r: &Matrix3<f64>) -> f64 {
 /// allocates: no, blocks: no.
 pub fn level_rotation(n: &Vector3<f64>) -> Matrix3<f64> {
     let norm = n.norm();
-    if !(norm > 0.0) {
+    if norm.is_nan() || norm <= 0.0 {
         return Matrix3::identity();
     }
     let n = n / norm;

@@ -76,7 +76,7 @@ pub fn zmp_from_com(
 ) -> Result<f64, LipmError> {
     check_positive(height_m, LipmError::NonPositiveHeight { height_m })?;
     let support_m_s2 = z_ddot_m_s2 + gravity_m_s2;
-    if !(support_m_s2.abs() >= MIN_SUPPORT_ACCELERATION_M_S2) {
+    if support_m_s2.is_nan() || support_m_s2.abs() < MIN_SUPPORT_ACCELERATION_M_S2 {
         return Err(LipmError::NearFreeFall { support_m_s2 });
     }
     Ok(c_m - height_m * c_ddot_m_s2 / support_m_s2)

@@ -6,12 +6,12 @@
 //! than act on old data; the hal's watchdog takes over if the controller itself goes silent.
 
 use crate::balance::{BalanceController, BalanceParams};
+use ipc_types::robot::RobotConfig;
 use ipc_types::services as svc;
 use ipc_types::{
     ControllerMode, ControllerTelemetry, Header, JointCommandSample, JointStateSample, JointStatus,
     MAX_JOINTS, process,
 };
-use ipc_types::robot::RobotConfig;
 
 /// Pacing of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,6 +37,9 @@ pub enum RunError {
     /// Config.
     #[error(transparent)]
     Config(#[from] ipc_types::robot::ConfigError),
+    /// The balance controller cannot be built for this robot.
+    #[error(transparent)]
+    Balance(#[from] crate::balance::BalanceError),
     /// iceoryx2.
     #[error(transparent)]
     Ipc(#[from] svc::IpcError),
@@ -62,10 +65,13 @@ pub struct Tick {
 
 impl Tick {
     /// Builds the tick for `robot` with `params`.
-    pub fn new(robot: &RobotConfig, params: &BalanceParams) -> Self {
+    pub fn new(
+        robot: &RobotConfig,
+        params: &BalanceParams,
+    ) -> Result<Self, crate::balance::BalanceError> {
         let n = robot.joints.len();
-        Self {
-            ctrl: BalanceController::new(robot, params),
+        Ok(Self {
+            ctrl: BalanceController::new(robot, params)?,
             joint_count: n,
             stale_limit: params.stale_ticks,
             period_s: 1.0 / params.rate_hz,
@@ -80,7 +86,7 @@ impl Tick {
             q: [0.0; MAX_JOINTS],
             qd: [0.0; MAX_JOINTS],
             tau: [0.0; MAX_JOINTS],
-        }
+        })
     }
 
     /// One tick on the newest joint state (if any arrived). Returns whether a command should be
@@ -91,7 +97,9 @@ impl Tick {
             Some(s) if s.header.seq != self.last_state_seq && s.joint_count as usize == n => {
                 self.last_state_seq = s.header.seq;
                 self.ticks_since_state = 0;
-                let all_fresh = s.joints[..n].iter().all(|j| j.status() == JointStatus::Fresh);
+                let all_fresh = s.joints[..n]
+                    .iter()
+                    .all(|j| j.status() == JointStatus::Fresh);
                 if all_fresh {
                     for i in 0..n {
                         self.q[i] = s.joints[i].position_rad;
@@ -109,15 +117,24 @@ impl Tick {
         self.telemetry.tick += 1;
         self.telemetry.state_seq = self.last_state_seq;
         if fresh {
-            self.started = true;
-            let t = self.ctrl.tick(&self.q[..n], &self.qd[..n], &self.tau[..n], self.period_s, &mut self.command.joints[..n]);
-            self.telemetry.com_m = t.com_m;
-            self.telemetry.com_vel_m_s = t.com_vel_m_s;
-            self.telemetry.zmp_desired_m = t.zmp_desired_m;
-            self.telemetry.zmp_estimated_m = t.zmp_estimated_m;
-            self.telemetry.capture_point_m = t.capture_point_m;
-            self.telemetry.zmp_margin_m = t.zmp_margin_m;
-            self.telemetry.mode = ControllerMode::Balancing as u32;
+            match self.ctrl.tick(
+                &self.q[..n],
+                &self.qd[..n],
+                &self.tau[..n],
+                self.period_s,
+                &mut self.command.joints[..n],
+            ) {
+                Ok(t) => {
+                    self.started = true;
+                    t.write_to(&mut self.telemetry);
+                    self.telemetry.mode = ControllerMode::Balancing as u32;
+                }
+                Err(_) => {
+                    // The state makes no sense to the model (non-finite, out of reach): hold
+                    // the last command and report the fault; the hal limits what goes out.
+                    self.telemetry.mode = ControllerMode::Fault as u32;
+                }
+            }
         } else if self.started {
             // Missing or partly stale state: keep sending the last command unchanged (the hal
             // keeps the drivers fed) and say so; never compute on old data.
@@ -154,13 +171,18 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     let command_event = svc::notifier(&node, svc::JOINT_COMMAND_EVENT)?;
     let telemetry = svc::publisher::<ControllerTelemetry>(&node, svc::TELEMETRY)?;
 
-    let mut tick = Tick::new(robot, &params);
+    let mut tick = Tick::new(robot, &params)?;
     let _rt = process::apply_realtime("keel-controller", &params.realtime);
     let period = (1e9 / params.rate_hz).round() as u64;
     let mut deadline = ipc_types::monotonic_ns() + period;
     let mut seq = 0u64;
     let mut overruns = 0u64;
-    tracing::info!("controller: {} joints, {} Hz, {:?}", robot.joints.len(), params.rate_hz, opts.clock);
+    tracing::info!(
+        "controller: {} joints, {} Hz, {:?}",
+        robot.joints.len(),
+        params.rate_hz,
+        opts.clock
+    );
 
     while !process::terminate_requested() {
         let (wake, latency, state) = match opts.clock {
@@ -176,7 +198,9 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
                     s = svc::latest(&states);
                 }
                 let wake = ipc_types::monotonic_ns();
-                let lat = s.map(|s| wake.saturating_sub(s.header.stamp_ns)).unwrap_or(0);
+                let lat = s
+                    .map(|s| wake.saturating_sub(s.header.stamp_ns))
+                    .unwrap_or(0);
                 (wake, lat, s)
             }
         };
@@ -204,7 +228,10 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
         t.wakeup_latency_ns = latency;
         t.compute_ns = done - wake;
         t.overruns = overruns;
-        t.header = Header { seq: t.tick, stamp_ns: done };
+        t.header = Header {
+            seq: t.tick,
+            stamp_ns: done,
+        };
         svc::publish(&telemetry, *t);
     }
     tracing::info!("controller: termination requested, stopping");

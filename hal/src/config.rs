@@ -58,7 +58,10 @@ impl HalConfig {
             message,
         };
         if !(c.rate_hz.is_finite() && c.rate_hz > 0.0 && c.rate_hz <= 10_000.0) {
-            return Err(err("rate_hz", format!("must be in (0, 10000] Hz, got {}", c.rate_hz)));
+            return Err(err(
+                "rate_hz",
+                format!("must be in (0, 10000] Hz, got {}", c.rate_hz),
+            ));
         }
         if !(c.reply_deadline_fraction > 0.0 && c.reply_deadline_fraction < 1.0) {
             return Err(err(
@@ -87,15 +90,24 @@ impl HalConfig {
             if c.damping_kd_nm_s_per_rad > j.motor.kd_max_nm_s_per_rad {
                 return Err(err(
                     "damping_kd_nm_s_per_rad",
-                    format!("{} exceeds joint `{}`'s motor kd range {}", c.damping_kd_nm_s_per_rad, j.name, j.motor.kd_max_nm_s_per_rad),
+                    format!(
+                        "{} exceeds joint `{}`'s motor kd range {}",
+                        c.damping_kd_nm_s_per_rad, j.name, j.motor.kd_max_nm_s_per_rad
+                    ),
                 ));
             }
         }
         if c.damping_kd_nm_s_per_rad.is_nan() || c.damping_kd_nm_s_per_rad <= 0.0 {
             return Err(err("damping_kd_nm_s_per_rad", "must be > 0".into()));
         }
-        if c.startup_reply_timeout_ms.is_nan() || c.startup_reply_timeout_ms <= 0.0 || c.startup_attempts == 0 {
-            return Err(err("startup_reply_timeout_ms", "timeout and attempts must be > 0".into()));
+        if c.startup_reply_timeout_ms.is_nan()
+            || c.startup_reply_timeout_ms <= 0.0
+            || c.startup_attempts == 0
+        {
+            return Err(err(
+                "startup_reply_timeout_ms",
+                "timeout and attempts must be > 0".into(),
+            ));
         }
         if c.lockstep_timeout_ms.is_nan() || c.lockstep_timeout_ms <= 0.0 {
             return Err(err("lockstep_timeout_ms", "must be > 0".into()));
@@ -114,7 +126,8 @@ mod tests {
     use super::*;
 
     fn robot_with_hal(hal: &str) -> RobotConfig {
-        let text = ipc_types::robot::REFERENCE_ROBOT_TOML.replace("[hal]\nrate_hz = 1000.0", &format!("[hal]\n{hal}"));
+        let text = ipc_types::robot::REFERENCE_ROBOT_TOML
+            .replace("[hal]\nrate_hz = 1000.0", &format!("[hal]\n{hal}"));
         RobotConfig::from_toml(&text, "t.toml").unwrap()
     }
 
@@ -127,7 +140,8 @@ mod tests {
 
     #[test]
     fn unknown_hal_field_is_named() {
-        let e = HalConfig::from_robot(&robot_with_hal("rate_hz = 1000.0\nwatchdog_tick = 3")).unwrap_err();
+        let e = HalConfig::from_robot(&robot_with_hal("rate_hz = 1000.0\nwatchdog_tick = 3"))
+            .unwrap_err();
         assert!(e.field.starts_with("hal"), "{e}");
         assert!(e.message.contains("watchdog_tick"), "{e}");
     }
@@ -140,7 +154,8 @@ mod tests {
 
     #[test]
     fn damping_gain_beyond_a_motor_kd_range_is_refused() {
-        let e = HalConfig::from_robot(&robot_with_hal("damping_kd_nm_s_per_rad = 9.0")).unwrap_err();
+        let e =
+            HalConfig::from_robot(&robot_with_hal("damping_kd_nm_s_per_rad = 9.0")).unwrap_err();
         assert_eq!(e.field, "hal.damping_kd_nm_s_per_rad", "{e}");
     }
 }

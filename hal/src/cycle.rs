@@ -11,7 +11,7 @@ use crate::mit::{self, MitCommand, MitRanges, Special};
 use crate::safety::{self, JointLimits, Limited};
 use ipc_types::robot::RobotConfig;
 use ipc_types::{
-    Header, HalCounters, JointCommand, JointCommandSample, JointState, JointStateSample,
+    HalCounters, Header, JointCommand, JointCommandSample, JointState, JointStateSample,
     JointStatus, MAX_JOINTS, hal_flags,
 };
 
@@ -80,14 +80,21 @@ pub struct Hal<B: CanBus> {
 impl<B: CanBus> Hal<B> {
     /// Builds the hal for `robot` over `buses` (one per `robot.buses`, same order).
     pub fn new(robot: &RobotConfig, cfg: &HalConfig, buses: BusSet<B>) -> Result<Self, HalError> {
-        assert_eq!(buses.len(), robot.buses.len(), "one bus endpoint per configured bus");
+        assert_eq!(
+            buses.len(),
+            robot.buses.len(),
+            "one bus endpoint per configured bus"
+        );
         let mut reply_map = vec![[0u8; 256]; robot.buses.len()];
         let mut joints = Vec::with_capacity(robot.joints.len());
         for (i, j) in robot.joints.iter().enumerate() {
             if j.can_id > 0xFF {
                 return Err(HalError::Config {
                     joint: j.name.clone(),
-                    message: format!("CAN id {} does not fit the MIT reply's 8-bit motor id", j.can_id),
+                    message: format!(
+                        "CAN id {} does not fit the MIT reply's 8-bit motor id",
+                        j.can_id
+                    ),
                 });
             }
             reply_map[j.bus][usize::from(j.can_id)] = (i + 1) as u8;
@@ -148,13 +155,21 @@ impl<B: CanBus> Hal<B> {
 
     /// Start-up: "enter motor mode" on every joint, requiring a reply from each; the replies
     /// fill the first state sample. A silent motor stops start-up with an error naming it.
-    pub fn start(&mut self, reply_timeout_ns: u64, attempts: u32, robot: &RobotConfig) -> Result<(), HalError> {
+    pub fn start(
+        &mut self,
+        reply_timeout_ns: u64,
+        attempts: u32,
+        robot: &RobotConfig,
+    ) -> Result<(), HalError> {
         self.replied = [false; MAX_JOINTS];
         for _ in 0..attempts {
             for i in 0..self.joints.len() {
                 if !self.replied[i] {
                     let j = self.joints[i];
-                    self.send(j.bus, &mit::special_frame(j.can_id, Special::EnterMotorMode));
+                    self.send(
+                        j.bus,
+                        &mit::special_frame(j.can_id, Special::EnterMotorMode),
+                    );
                 }
             }
             let deadline = ipc_types::monotonic_ns() + reply_timeout_ns;
@@ -164,7 +179,9 @@ impl<B: CanBus> Hal<B> {
                 return Ok(());
             }
         }
-        let i = (0..self.joints.len()).find(|i| !self.replied[*i]).unwrap_or(0);
+        let i = (0..self.joints.len())
+            .find(|i| !self.replied[*i])
+            .unwrap_or(0);
         let j = &robot.joints[i];
         Err(HalError::SilentMotor {
             joint: j.name.clone(),
@@ -180,7 +197,11 @@ impl<B: CanBus> Hal<B> {
     /// replies are collected until `reply_deadline_ns` (`CLOCK_MONOTONIC`) or until every joint
     /// answered. Returns the joint-state sample to publish.
     /// allocates: no; blocks: until the reply deadline at most.
-    pub fn cycle(&mut self, fresh: Option<&JointCommandSample>, reply_deadline_ns: u64) -> &JointStateSample {
+    pub fn cycle(
+        &mut self,
+        fresh: Option<&JointCommandSample>,
+        reply_deadline_ns: u64,
+    ) -> &JointStateSample {
         let n = self.joints.len();
         let usable = fresh.filter(|c| c.joint_count as usize == n);
         if let Some(c) = usable {
@@ -204,14 +225,20 @@ impl<B: CanBus> Hal<B> {
                 safety::damping(self.damping_kd, self.state.joints[i].position_rad)
             } else {
                 // Not damping implies a command was received.
-                let c = self.last_command.as_ref().map(|c| c.joints[i]).unwrap_or_default();
+                let c = self
+                    .last_command
+                    .as_ref()
+                    .map(|c| c.joints[i])
+                    .unwrap_or_default();
                 match safety::limit_command(&c, &self.joints[i].limits) {
                     Limited::Clean(c) => c,
                     Limited::Clamped(c) => {
                         flags |= hal_flags::LIMITED;
                         c
                     }
-                    Limited::NonFinite => safety::damping(self.damping_kd, self.state.joints[i].position_rad),
+                    Limited::NonFinite => {
+                        safety::damping(self.damping_kd, self.state.joints[i].position_rad)
+                    }
                 }
             };
             self.send_command(i, &js);
@@ -379,7 +406,16 @@ mod tests {
                 return Ok(());
             }
             if let Some((_, r)) = self.motors.iter().find(|(m, _)| *m == id) {
-                self.rx.push_back(mit::encode_reply(self.host_id, id as u8, 0.25, -0.5, 1.5, r, 8, [0, 0]));
+                self.rx.push_back(mit::encode_reply(
+                    self.host_id,
+                    id as u8,
+                    0.25,
+                    -0.5,
+                    1.5,
+                    r,
+                    8,
+                    [0, 0],
+                ));
             }
             Ok(())
         }
@@ -402,8 +438,18 @@ mod tests {
             .enumerate()
             .map(|(b, bus)| FakeBus {
                 host_id: bus.host_id,
-                motors: robot.joints.iter().filter(|j| j.bus == b).map(|j| (j.can_id, MitRanges::from(&j.motor))).collect(),
-                silent: robot.joints.iter().filter(|j| j.bus == b && silent.contains(&j.name.as_str())).map(|j| j.can_id).collect(),
+                motors: robot
+                    .joints
+                    .iter()
+                    .filter(|j| j.bus == b)
+                    .map(|j| (j.can_id, MitRanges::from(&j.motor)))
+                    .collect(),
+                silent: robot
+                    .joints
+                    .iter()
+                    .filter(|j| j.bus == b && silent.contains(&j.name.as_str()))
+                    .map(|j| j.can_id)
+                    .collect(),
                 rx: VecDeque::new(),
                 sent: Vec::new(),
                 inject: Vec::new(),
@@ -432,7 +478,15 @@ mod tests {
 
     fn decode_last(h: &mut Hal<FakeBus>, robot: &RobotConfig, joint: usize) -> MitCommand {
         let j = &robot.joints[joint];
-        let f = h.buses_mut().bus_mut(j.bus).sent.iter().rev().find(|f| f.id == u32::from(j.can_id)).copied().unwrap();
+        let f = h
+            .buses_mut()
+            .bus_mut(j.bus)
+            .sent
+            .iter()
+            .rev()
+            .find(|f| f.id == u32::from(j.can_id))
+            .copied()
+            .unwrap();
         mit::decode_command(&f, j.can_id, &MitRanges::from(&j.motor)).unwrap()
     }
 
@@ -444,9 +498,16 @@ mod tests {
         for b in 0..r.buses.len() {
             let sent = &h.buses_mut().bus_mut(b).sent;
             assert_eq!(sent.len(), 3);
-            assert!(sent.iter().all(|f| mit::parse_special(f) == Some(Special::EnterMotorMode)));
+            assert!(
+                sent.iter()
+                    .all(|f| mit::parse_special(f) == Some(Special::EnterMotorMode))
+            );
         }
-        assert!(joint_states(h.state()).iter().all(|s| s.status() == JointStatus::Fresh));
+        assert!(
+            joint_states(h.state())
+                .iter()
+                .all(|s| s.status() == JointStatus::Fresh)
+        );
     }
 
     #[test]
@@ -454,7 +515,13 @@ mod tests {
         let r = RobotConfig::reference();
         let mut h = hal(&r, &["right_knee"]);
         let e = h.start(1_000_000, 2, &r).unwrap_err().to_string();
-        assert!(e.contains("right_knee") && e.contains("right_lower") && e.contains("vcan3") && e.contains("CAN id 4"), "{e}");
+        assert!(
+            e.contains("right_knee")
+                && e.contains("right_lower")
+                && e.contains("vcan3")
+                && e.contains("CAN id 4"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -466,8 +533,16 @@ mod tests {
         for (i, j) in r.joints.iter().enumerate() {
             let js = s.joints[i];
             // The fake motor reports 0.25 rad, −0.5 rad/s, 1.5 N·m in motor space (quantised).
-            assert!((js.position_rad - j.direction * (0.25 - j.zero_offset_rad)).abs() < 1e-3, "{}", j.name);
-            assert!((js.velocity_rad_s - j.direction * -0.5).abs() < 0.05, "{}", j.name);
+            assert!(
+                (js.position_rad - j.direction * (0.25 - j.zero_offset_rad)).abs() < 1e-3,
+                "{}",
+                j.name
+            );
+            assert!(
+                (js.velocity_rad_s - j.direction * -0.5).abs() < 0.05,
+                "{}",
+                j.name
+            );
             assert!((js.torque_nm - j.direction * 1.5).abs() < 0.1, "{}", j.name);
         }
         assert_eq!(s.command_seq, 1);
@@ -485,15 +560,27 @@ mod tests {
         for (b, _) in r.buses.iter().enumerate() {
             let mut ids: Vec<u32> = h.buses_mut().bus_mut(b).sent.iter().map(|f| f.id).collect();
             ids.sort();
-            let mut want: Vec<u32> = r.joints.iter().filter(|j| j.bus == b).map(|j| u32::from(j.can_id)).collect();
+            let mut want: Vec<u32> = r
+                .joints
+                .iter()
+                .filter(|j| j.bus == b)
+                .map(|j| u32::from(j.can_id))
+                .collect();
             want.sort();
             assert_eq!(ids, want);
         }
         // Motor-space position carries direction and zero offset: joint 0 rad → offset.
-        let right_roll = r.joints.iter().position(|j| j.name == "right_hip_roll").unwrap();
+        let right_roll = r
+            .joints
+            .iter()
+            .position(|j| j.name == "right_hip_roll")
+            .unwrap();
         let m = decode_last(&mut h, &r, right_roll);
         assert!((m.position_rad - 0.05).abs() < 1e-3, "{m:?}");
-        assert!((m.torque_nm + 3.0).abs() < 0.05, "direction −1 flips torque: {m:?}");
+        assert!(
+            (m.torque_nm + 3.0).abs() < 0.05,
+            "direction −1 flips torque: {m:?}"
+        );
     }
 
     #[test]
@@ -505,8 +592,15 @@ mod tests {
         assert!(!h.damping());
         for missed in 1..=2 {
             let s = *h.cycle(None, soon());
-            assert_eq!(s.hal_flags & hal_flags::DAMPING, 0, "still holding after {missed} missed");
-            assert!(decode_last(&mut h, &r, 0).kp_nm_per_rad > 9.0, "the last command is held");
+            assert_eq!(
+                s.hal_flags & hal_flags::DAMPING,
+                0,
+                "still holding after {missed} missed"
+            );
+            assert!(
+                decode_last(&mut h, &r, 0).kp_nm_per_rad > 9.0,
+                "the last command is held"
+            );
         }
         let s = *h.cycle(None, soon());
         assert_ne!(s.hal_flags & hal_flags::DAMPING, 0);
@@ -535,9 +629,15 @@ mod tests {
         let s = *h.cycle(Some(&c), soon());
         assert_ne!(s.hal_flags & hal_flags::LIMITED, 0);
         let m0 = decode_last(&mut h, &r, 0);
-        assert!((m0.position_rad - 0.5).abs() < 1e-3 && (m0.torque_nm - 18.0).abs() < 0.02, "{m0:?}");
+        assert!(
+            (m0.position_rad - 0.5).abs() < 1e-3 && (m0.torque_nm - 18.0).abs() < 0.02,
+            "{m0:?}"
+        );
         let m1 = decode_last(&mut h, &r, 1);
-        assert_eq!(m1.kp_nm_per_rad, 0.0, "non-finite command is treated as missing: damping");
+        assert_eq!(
+            m1.kp_nm_per_rad, 0.0,
+            "non-finite command is treated as missing: damping"
+        );
     }
 
     #[test]
@@ -547,11 +647,20 @@ mod tests {
         h.start(1_000_000, 1, &r).unwrap();
         let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
         let bus = r.joints[knee].bus;
-        h.buses_mut().bus_mut(bus).silent.push(r.joints[knee].can_id);
+        h.buses_mut()
+            .bus_mut(bus)
+            .silent
+            .push(r.joints[knee].can_id);
         let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
         assert_eq!(s.joints[knee].status(), JointStatus::Stale);
         assert_eq!(s.counters.stale_replies, 1);
-        assert_eq!(joint_states(&s).iter().filter(|j| j.status() == JointStatus::Fresh).count(), 11);
+        assert_eq!(
+            joint_states(&s)
+                .iter()
+                .filter(|j| j.status() == JointStatus::Fresh)
+                .count(),
+            11
+        );
     }
 
     #[test]
@@ -560,16 +669,26 @@ mod tests {
         let mut h = hal(&r, &[]);
         h.start(1_000_000, 1, &r).unwrap();
         let junk = vec![
-            CanFrame::new(0, &[1, 2, 3]).unwrap(),                     // host id, too short: malformed
-            CanFrame::new(0, &[77, 0, 0, 0, 0, 0, 0, 0]).unwrap(),     // unknown motor id 77
-            CanFrame::new(0x123, &[1, 0, 0, 0, 0, 0, 0, 0]).unwrap(),  // not addressed to the host
-            CanFrame { id: 0x1234_5678, len: 8, data: [0; 8], extended: true, rtr: false },
+            CanFrame::new(0, &[1, 2, 3]).unwrap(), // host id, too short: malformed
+            CanFrame::new(0, &[77, 0, 0, 0, 0, 0, 0, 0]).unwrap(), // unknown motor id 77
+            CanFrame::new(0x123, &[1, 0, 0, 0, 0, 0, 0, 0]).unwrap(), // not addressed to the host
+            CanFrame {
+                id: 0x1234_5678,
+                len: 8,
+                data: [0; 8],
+                extended: true,
+                rtr: false,
+            },
         ];
         h.buses_mut().bus_mut(0).inject = junk;
         let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
         assert_eq!(s.counters.frames_malformed, 1);
         assert_eq!(s.counters.frames_unknown, 3);
-        assert!(joint_states(&s).iter().all(|j| j.status() == JointStatus::Fresh));
+        assert!(
+            joint_states(&s)
+                .iter()
+                .all(|j| j.status() == JointStatus::Fresh)
+        );
     }
 
     #[test]
@@ -583,12 +702,20 @@ mod tests {
             let sent = &h.buses_mut().bus_mut(b).sent;
             let tail = &sent[sent.len() - 6..];
             for f in &tail[..3] {
-                let j = r.joints.iter().find(|j| j.bus == b && u32::from(j.can_id) == f.id).unwrap();
+                let j = r
+                    .joints
+                    .iter()
+                    .find(|j| j.bus == b && u32::from(j.can_id) == f.id)
+                    .unwrap();
                 let m = mit::decode_command(f, j.can_id, &MitRanges::from(&j.motor)).unwrap();
                 assert_eq!(m.kp_nm_per_rad, 0.0);
                 assert!(m.kd_nm_s_per_rad > 1.9);
             }
-            assert!(tail[3..].iter().all(|f| mit::parse_special(f) == Some(Special::ExitMotorMode)));
+            assert!(
+                tail[3..]
+                    .iter()
+                    .all(|f| mit::parse_special(f) == Some(Special::ExitMotorMode))
+            );
         }
     }
 }

@@ -21,7 +21,9 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     ipc_types::process::install_termination_handler();
@@ -29,7 +31,11 @@ fn main() -> anyhow::Result<()> {
     let robot = ipc_types::robot::RobotConfig::load(args.config.as_deref())?;
     let opts = RunOptions {
         instance: args.instance,
-        clock: if args.lockstep { Clock::Lockstep } else { Clock::RealTime },
+        clock: if args.lockstep {
+            Clock::Lockstep
+        } else {
+            Clock::RealTime
+        },
     };
     run(&robot, &opts).context("keel-hal")?;
     Ok(())

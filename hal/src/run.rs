@@ -65,7 +65,12 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
         buses.push(AnyBus::open(&b.interface, &opts.instance)?);
     }
     let backend = robot.buses.first().map(|b| Backend::of(&b.interface));
-    tracing::info!("hal: {} joints on {} buses ({:?})", robot.joints.len(), robot.buses.len(), backend);
+    tracing::info!(
+        "hal: {} joints on {} buses ({:?})",
+        robot.joints.len(),
+        robot.buses.len(),
+        backend
+    );
 
     let node = svc::node(&opts.instance)?;
     let commands = svc::subscriber::<JointCommandSample>(&node, svc::JOINT_COMMAND)?;
@@ -96,7 +101,10 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
             Clock::RealTime => last_cycle + period + period / 4,
         };
         let mut fresh = svc::latest(&commands);
-        while fresh.is_none() && ipc_types::monotonic_ns() < wait_deadline && !process::terminate_requested() {
+        while fresh.is_none()
+            && ipc_types::monotonic_ns() < wait_deadline
+            && !process::terminate_requested()
+        {
             svc::wait_until(&command_event, wait_deadline);
             fresh = svc::latest(&commands);
         }

@@ -60,11 +60,17 @@ pub fn limit_command(cmd: &JointCommand, lim: &JointLimits) -> Limited {
         return Limited::NonFinite;
     }
     let out = JointCommand {
-        position_rad: cmd.position_rad.clamp(lim.position_min_rad, lim.position_max_rad),
-        velocity_rad_s: cmd.velocity_rad_s.clamp(-lim.velocity_max_rad_s, lim.velocity_max_rad_s),
+        position_rad: cmd
+            .position_rad
+            .clamp(lim.position_min_rad, lim.position_max_rad),
+        velocity_rad_s: cmd
+            .velocity_rad_s
+            .clamp(-lim.velocity_max_rad_s, lim.velocity_max_rad_s),
         kp_nm_per_rad: cmd.kp_nm_per_rad.clamp(0.0, lim.kp_max),
         kd_nm_s_per_rad: cmd.kd_nm_s_per_rad.clamp(0.0, lim.kd_max),
-        torque_ff_nm: cmd.torque_ff_nm.clamp(-lim.torque_max_nm, lim.torque_max_nm),
+        torque_ff_nm: cmd
+            .torque_ff_nm
+            .clamp(-lim.torque_max_nm, lim.torque_max_nm),
     };
     if out == *cmd {
         Limited::Clean(out)
@@ -112,20 +118,29 @@ mod tests {
 
     #[test]
     fn command_within_limits_passes_unchanged() {
-        assert_eq!(limit_command(&cmd(0.1, 5.0), &lim()), Limited::Clean(cmd(0.1, 5.0)));
+        assert_eq!(
+            limit_command(&cmd(0.1, 5.0), &lim()),
+            Limited::Clean(cmd(0.1, 5.0))
+        );
     }
 
     #[test]
     fn position_is_clamped_to_joint_limits() {
-        let Limited::Clamped(c) = limit_command(&cmd(2.0, 0.0), &lim()) else { panic!() };
+        let Limited::Clamped(c) = limit_command(&cmd(2.0, 0.0), &lim()) else {
+            panic!()
+        };
         assert_eq!(c.position_rad, 0.8);
-        let Limited::Clamped(c) = limit_command(&cmd(-2.0, 0.0), &lim()) else { panic!() };
+        let Limited::Clamped(c) = limit_command(&cmd(-2.0, 0.0), &lim()) else {
+            panic!()
+        };
         assert_eq!(c.position_rad, -0.5);
     }
 
     #[test]
     fn torque_is_clamped_to_the_smaller_of_cap_and_motor_range() {
-        let Limited::Clamped(c) = limit_command(&cmd(0.0, -100.0), &lim()) else { panic!() };
+        let Limited::Clamped(c) = limit_command(&cmd(0.0, -100.0), &lim()) else {
+            panic!()
+        };
         assert_eq!(c.torque_ff_nm, -60.0);
         let r = ipc_types::robot::RobotConfig::reference();
         let knee = r.joints.iter().find(|j| j.name == "left_knee").unwrap();
@@ -139,13 +154,21 @@ mod tests {
         let mut c = cmd(0.0, 0.0);
         c.kp_nm_per_rad = -3.0;
         c.kd_nm_s_per_rad = 99.0;
-        let Limited::Clamped(o) = limit_command(&c, &lim()) else { panic!() };
+        let Limited::Clamped(o) = limit_command(&c, &lim()) else {
+            panic!()
+        };
         assert_eq!((o.kp_nm_per_rad, o.kd_nm_s_per_rad), (0.0, 5.0));
     }
 
     #[test]
     fn non_finite_command_counts_as_missing() {
-        assert_eq!(limit_command(&cmd(f64::NAN, 0.0), &lim()), Limited::NonFinite);
-        assert_eq!(limit_command(&cmd(0.0, f64::INFINITY), &lim()), Limited::NonFinite);
+        assert_eq!(
+            limit_command(&cmd(f64::NAN, 0.0), &lim()),
+            Limited::NonFinite
+        );
+        assert_eq!(
+            limit_command(&cmd(0.0, f64::INFINITY), &lim()),
+            Limited::NonFinite
+        );
     }
 }

@@ -30,7 +30,10 @@ pub struct Header {
 
 /// Reads `CLOCK_MONOTONIC` in nanoseconds. allocates: no, blocks: no.
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes one timespec into memory we own.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -335,14 +338,26 @@ mod tests {
     #[test]
     fn sample_sizes_and_alignments_are_pinned() {
         assert_eq!((size_of::<Header>(), align_of::<Header>()), (16, 8));
-        assert_eq!((size_of::<JointCommand>(), align_of::<JointCommand>()), (40, 8));
-        assert_eq!(size_of::<JointCommandSample>(), 16 + 8 + 8 + 40 * MAX_JOINTS);
+        assert_eq!(
+            (size_of::<JointCommand>(), align_of::<JointCommand>()),
+            (40, 8)
+        );
+        assert_eq!(
+            size_of::<JointCommandSample>(),
+            16 + 8 + 8 + 40 * MAX_JOINTS
+        );
         assert_eq!(align_of::<JointCommandSample>(), 8);
         assert_eq!((size_of::<JointState>(), align_of::<JointState>()), (32, 8));
         assert_eq!(size_of::<HalCounters>(), 64);
-        assert_eq!(size_of::<JointStateSample>(), 16 + 8 + 8 + 64 + 32 * MAX_JOINTS);
+        assert_eq!(
+            size_of::<JointStateSample>(),
+            16 + 8 + 8 + 64 + 32 * MAX_JOINTS
+        );
         assert_eq!(align_of::<JointStateSample>(), 8);
-        assert_eq!(size_of::<ControllerTelemetry>(), 16 + 6 * 8 + 5 * 16 + 8 + 8);
+        assert_eq!(
+            size_of::<ControllerTelemetry>(),
+            16 + 6 * 8 + 5 * 16 + 8 + 8
+        );
         assert_eq!(size_of::<VelocityCommand>(), 16 + 24);
         assert_eq!(size_of::<FootTruth>(), 24 + 16 + 8 + 8);
         assert_eq!(

@@ -70,7 +70,9 @@ pub fn apply_realtime(process: &str, rt: &RealtimeConfig) -> RealtimeReport {
         let ids = core_affinity::get_core_ids().unwrap_or_default();
         match ids.into_iter().find(|c| c.id == cpu) {
             Some(core) if core_affinity::set_for_current(core) => report.pinned = Some(cpu),
-            _ => tracing::warn!("{process}: cannot pin to CPU {cpu} (not present or not permitted)"),
+            _ => {
+                tracing::warn!("{process}: cannot pin to CPU {cpu} (not present or not permitted)")
+            }
         }
     }
     if rt.fifo_priority > 0 {
@@ -99,6 +101,11 @@ pub fn sleep_until(deadline_ns: u64) {
     };
     // SAFETY: valid timespec; EINTR simply returns early and the caller re-checks its deadline.
     unsafe {
-        libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut());
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        );
     }
 }

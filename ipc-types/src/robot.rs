@@ -201,7 +201,11 @@ impl Geometry {
 
     /// Hip joint position relative to the CoM (pelvis frame), m.
     pub fn hip_offset(&self, leg: Leg) -> [f64; 3] {
-        [0.0, leg.side() * self.hip_width_m / 2.0, -self.com_above_hip_m]
+        [
+            0.0,
+            leg.side() * self.hip_width_m / 2.0,
+            -self.com_above_hip_m,
+        ]
     }
 
     /// Vertical hip-to-ankle distance when the CoM stands at its nominal height, m.
@@ -365,8 +369,9 @@ impl RobotConfig {
             None => Ok(Self::reference()),
             Some(p) => {
                 let origin = p.display().to_string();
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| ConfigError::new(&origin, "<file>", format!("cannot read: {e}")))?;
+                let text = std::fs::read_to_string(p).map_err(|e| {
+                    ConfigError::new(&origin, "<file>", format!("cannot read: {e}"))
+                })?;
                 Self::from_toml(&text, &origin)
             }
         }
@@ -419,7 +424,11 @@ fn positive(origin: &str, field: &str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(ConfigError::new(origin, field, format!("must be a positive finite number, got {v}")))
+        Err(ConfigError::new(
+            origin,
+            field,
+            format!("must be a positive finite number, got {v}"),
+        ))
     }
 }
 
@@ -441,7 +450,11 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
         positive(origin, f, v)?;
     }
     if !(g.com_above_hip_m.is_finite() && g.com_above_hip_m >= 0.0) {
-        return Err(ConfigError::new(origin, "robot.com_above_hip_m", "must be ≥ 0"));
+        return Err(ConfigError::new(
+            origin,
+            "robot.com_above_hip_m",
+            "must be ≥ 0",
+        ));
     }
     let drop = g.nominal_leg_drop_m();
     if drop <= 0.0 || drop >= g.thigh_length_m + g.shank_length_m {
@@ -465,33 +478,64 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
         positive(origin, &f("kp_max_nm_per_rad"), m.kp_max_nm_per_rad)?;
         positive(origin, &f("kd_max_nm_s_per_rad"), m.kd_max_nm_s_per_rad)?;
         if !(6..=8).contains(&m.reply_bytes) {
-            return Err(ConfigError::new(origin, f("reply_bytes"), "must be 6, 7 or 8"));
+            return Err(ConfigError::new(
+                origin,
+                f("reply_bytes"),
+                "must be 6, 7 or 8",
+            ));
         }
         models.retain(|b| b.name != m.name);
         models.push(m.clone());
     }
 
     if spec.bus.is_empty() {
-        return Err(ConfigError::new(origin, "bus", "at least one [[bus]] is required"));
+        return Err(ConfigError::new(
+            origin,
+            "bus",
+            "at least one [[bus]] is required",
+        ));
     }
     let mut bus_names = HashSet::new();
     for (i, b) in spec.bus.iter().enumerate() {
         if !bus_names.insert(b.name.as_str()) {
-            return Err(ConfigError::new(origin, format!("bus[{i}].name"), format!("`{}` is used twice", b.name)));
+            return Err(ConfigError::new(
+                origin,
+                format!("bus[{i}].name"),
+                format!("`{}` is used twice", b.name),
+            ));
         }
         if b.interface.is_empty() || b.interface == "shm:" {
-            return Err(ConfigError::new(origin, format!("bus[{i}].interface"), "must name a SocketCAN interface or `shm:NAME`"));
+            return Err(ConfigError::new(
+                origin,
+                format!("bus[{i}].interface"),
+                "must name a SocketCAN interface or `shm:NAME`",
+            ));
         }
         if b.bitrate_bps == 0 {
-            return Err(ConfigError::new(origin, format!("bus[{i}].bitrate_bps"), "must be > 0"));
+            return Err(ConfigError::new(
+                origin,
+                format!("bus[{i}].bitrate_bps"),
+                "must be > 0",
+            ));
         }
         if b.host_id > 0x7FF {
-            return Err(ConfigError::new(origin, format!("bus[{i}].host_id"), "must be an 11-bit id (≤ 0x7FF)"));
+            return Err(ConfigError::new(
+                origin,
+                format!("bus[{i}].host_id"),
+                "must be an 11-bit id (≤ 0x7FF)",
+            ));
         }
     }
 
     if spec.joint.is_empty() || spec.joint.len() > MAX_JOINTS {
-        return Err(ConfigError::new(origin, "joint", format!("between 1 and {MAX_JOINTS} joints are required, got {}", spec.joint.len())));
+        return Err(ConfigError::new(
+            origin,
+            "joint",
+            format!(
+                "between 1 and {MAX_JOINTS} joints are required, got {}",
+                spec.joint.len()
+            ),
+        ));
     }
     let mut joints = Vec::with_capacity(spec.joint.len());
     let mut names = HashSet::new();
@@ -500,46 +544,103 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
     for (i, j) in spec.joint.iter().enumerate() {
         let f = |n: &str| format!("joint[{i}].{n}");
         if !names.insert(j.name.as_str()) {
-            return Err(ConfigError::new(origin, f("name"), format!("`{}` is used twice", j.name)));
+            return Err(ConfigError::new(
+                origin,
+                f("name"),
+                format!("`{}` is used twice", j.name),
+            ));
         }
-        let bus = spec.bus.iter().position(|b| b.name == j.bus).ok_or_else(|| {
-            ConfigError::new(origin, f("bus"), format!("no [[bus]] is named `{}`", j.bus))
-        })?;
+        let bus = spec
+            .bus
+            .iter()
+            .position(|b| b.name == j.bus)
+            .ok_or_else(|| {
+                ConfigError::new(origin, f("bus"), format!("no [[bus]] is named `{}`", j.bus))
+            })?;
         if j.can_id == 0 || j.can_id > 0x7FF || j.can_id == spec.bus[bus].host_id {
-            return Err(ConfigError::new(origin, f("can_id"), format!("must be an 11-bit id in 1..=0x7FF other than the bus host id, got {}", j.can_id)));
+            return Err(ConfigError::new(
+                origin,
+                f("can_id"),
+                format!(
+                    "must be an 11-bit id in 1..=0x7FF other than the bus host id, got {}",
+                    j.can_id
+                ),
+            ));
         }
         if !ids.insert((bus, j.can_id)) {
-            return Err(ConfigError::new(origin, f("can_id"), format!("id {} is used twice on bus `{}`", j.can_id, j.bus)));
+            return Err(ConfigError::new(
+                origin,
+                f("can_id"),
+                format!("id {} is used twice on bus `{}`", j.can_id, j.bus),
+            ));
         }
-        let motor = models.iter().find(|m| m.name == j.motor).cloned().ok_or_else(|| {
-            let known: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
-            ConfigError::new(origin, f("motor"), format!("unknown motor model `{}`; known: {}", j.motor, known.join(", ")))
-        })?;
+        let motor = models
+            .iter()
+            .find(|m| m.name == j.motor)
+            .cloned()
+            .ok_or_else(|| {
+                let known: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
+                ConfigError::new(
+                    origin,
+                    f("motor"),
+                    format!(
+                        "unknown motor model `{}`; known: {}",
+                        j.motor,
+                        known.join(", ")
+                    ),
+                )
+            })?;
         if j.direction != 1.0 && j.direction != -1.0 {
-            return Err(ConfigError::new(origin, f("direction"), format!("must be 1 or -1, got {}", j.direction)));
+            return Err(ConfigError::new(
+                origin,
+                f("direction"),
+                format!("must be 1 or -1, got {}", j.direction),
+            ));
         }
         if !j.zero_offset_rad.is_finite() {
-            return Err(ConfigError::new(origin, f("zero_offset_rad"), "must be finite"));
+            return Err(ConfigError::new(
+                origin,
+                f("zero_offset_rad"),
+                "must be finite",
+            ));
         }
         let [lo, hi] = j.position_limits_rad;
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-            return Err(ConfigError::new(origin, f("position_limits_rad"), format!("must be [min, max] with min < max, got [{lo}, {hi}]")));
+            return Err(ConfigError::new(
+                origin,
+                f("position_limits_rad"),
+                format!("must be [min, max] with min < max, got [{lo}, {hi}]"),
+            ));
         }
         for q in [lo, hi] {
             let m = j.direction * q + j.zero_offset_rad;
             if m.abs() > motor.position_max_rad {
-                return Err(ConfigError::new(origin, f("position_limits_rad"), format!(
-                    "limit {q} rad maps to motor angle {m:.3} rad, outside the {} range ±{} rad", motor.name, motor.position_max_rad)));
+                return Err(ConfigError::new(
+                    origin,
+                    f("position_limits_rad"),
+                    format!(
+                        "limit {q} rad maps to motor angle {m:.3} rad, outside the {} range ±{} rad",
+                        motor.name, motor.position_max_rad
+                    ),
+                ));
             }
         }
         positive(origin, &f("torque_cap_nm"), j.torque_cap_nm)?;
         positive(origin, &f("rotor_inertia_kg_m2"), j.rotor_inertia_kg_m2)?;
         if !(j.viscous_friction_nm_s >= 0.0 && j.coulomb_friction_nm >= 0.0) {
-            return Err(ConfigError::new(origin, f("viscous_friction_nm_s"), "friction must be ≥ 0"));
+            return Err(ConfigError::new(
+                origin,
+                f("viscous_friction_nm_s"),
+                "friction must be ≥ 0",
+            ));
         }
         let slot = &mut leg_joints[j.leg as usize][j.kind as usize];
         if *slot != usize::MAX {
-            return Err(ConfigError::new(origin, f("kind"), format!("leg {:?} already has a {:?} joint", j.leg, j.kind)));
+            return Err(ConfigError::new(
+                origin,
+                f("kind"),
+                format!("leg {:?} already has a {:?} joint", j.leg, j.kind),
+            ));
         }
         *slot = i;
         joints.push(Joint {
@@ -562,7 +663,11 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
     for leg in Leg::BOTH {
         for kind in JointKind::CHAIN {
             if leg_joints[leg as usize][kind as usize] == usize::MAX {
-                return Err(ConfigError::new(origin, "joint", format!("leg {leg:?} has no {kind:?} joint (a biped needs all six per leg)")));
+                return Err(ConfigError::new(
+                    origin,
+                    "joint",
+                    format!("leg {leg:?} has no {kind:?} joint (a biped needs all six per leg)"),
+                ));
             }
         }
     }
@@ -583,7 +688,10 @@ mod tests {
     use super::*;
 
     fn with(replace: &str, by: &str) -> Result<RobotConfig, ConfigError> {
-        assert!(REFERENCE_ROBOT_TOML.contains(replace), "fixture text `{replace}` not in config");
+        assert!(
+            REFERENCE_ROBOT_TOML.contains(replace),
+            "fixture text `{replace}` not in config"
+        );
         RobotConfig::from_toml(&REFERENCE_ROBOT_TOML.replacen(replace, by, 1), "test.toml")
     }
 
@@ -614,7 +722,11 @@ mod tests {
 
     #[test]
     fn unknown_field_is_named() {
-        let e = with("torque_cap_nm = 18.0", "torque_cap_nm = 18.0\ntorque_kap = 1").unwrap_err();
+        let e = with(
+            "torque_cap_nm = 18.0",
+            "torque_cap_nm = 18.0\ntorque_kap = 1",
+        )
+        .unwrap_err();
         assert!(e.field.starts_with("joint[0]"), "{e}");
         assert!(e.message.contains("torque_kap"), "{e}");
     }
@@ -642,7 +754,11 @@ mod tests {
 
     #[test]
     fn limits_outside_the_motor_range_are_rejected() {
-        let e = with("position_limits_rad = [-0.5, 0.5]", "position_limits_rad = [-0.5, 13.0]").unwrap_err();
+        let e = with(
+            "position_limits_rad = [-0.5, 0.5]",
+            "position_limits_rad = [-0.5, 13.0]",
+        )
+        .unwrap_err();
         assert_eq!(e.field, "joint[0].position_limits_rad", "{e}");
     }
 
@@ -661,8 +777,12 @@ mod tests {
                 assert!((j.to_joint_position(j.to_motor_position(q)) - q).abs() < 1e-12);
             }
         }
-        assert!(r.joints.iter().any(|j| j.direction < 0.0 && j.zero_offset_rad != 0.0),
-            "the reference robot exercises sign and offset");
+        assert!(
+            r.joints
+                .iter()
+                .any(|j| j.direction < 0.0 && j.zero_offset_rad != 0.0),
+            "the reference robot exercises sign and offset"
+        );
     }
 
     #[derive(Debug, Deserialize)]

@@ -56,7 +56,9 @@ pub const SUBSCRIBER_MAX_BUFFER: usize = 4096;
 
 /// Error of [`iceoryx_config`].
 #[derive(Debug, thiserror::Error)]
-#[error("instance name `{0}` is not usable as a shared-memory prefix (use [A-Za-z0-9_-], at most 32 bytes)")]
+#[error(
+    "instance name `{0}` is not usable as a shared-memory prefix (use [A-Za-z0-9_-], at most 32 bytes)"
+)]
 pub struct InstanceNameError(pub String);
 
 /// The iceoryx2 configuration for an instance: the default configuration with the instance as
@@ -136,8 +138,13 @@ pub fn node(instance: &str) -> Result<Node<ipc::Service>, IpcError> {
 fn pubsub<T: core::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     service: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
-    let name: ServiceName = service.try_into().map_err(|e| ipc_err("service name", service, e))?;
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    IpcError,
+> {
+    let name: ServiceName = service
+        .try_into()
+        .map_err(|e| ipc_err("service name", service, e))?;
     node.service_builder(&name)
         .publish_subscribe::<T>()
         .max_publishers(MAX_PUBLISHERS)
@@ -185,7 +192,9 @@ fn event(
     node: &Node<ipc::Service>,
     service: &str,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
-    let name: ServiceName = service.try_into().map_err(|e| ipc_err("service name", service, e))?;
+    let name: ServiceName = service
+        .try_into()
+        .map_err(|e| ipc_err("service name", service, e))?;
     node.service_builder(&name)
         .event()
         .max_listeners(MAX_SUBSCRIBERS)
@@ -195,7 +204,10 @@ fn event(
 }
 
 /// A notifier on the event service `service`.
-pub fn notifier(node: &Node<ipc::Service>, service: &str) -> Result<Notifier<ipc::Service>, IpcError> {
+pub fn notifier(
+    node: &Node<ipc::Service>,
+    service: &str,
+) -> Result<Notifier<ipc::Service>, IpcError> {
     event(node, service)?
         .notifier_builder()
         .create()
@@ -203,7 +215,10 @@ pub fn notifier(node: &Node<ipc::Service>, service: &str) -> Result<Notifier<ipc
 }
 
 /// A listener on the event service `service`.
-pub fn listener(node: &Node<ipc::Service>, service: &str) -> Result<Listener<ipc::Service>, IpcError> {
+pub fn listener(
+    node: &Node<ipc::Service>,
+    service: &str,
+) -> Result<Listener<ipc::Service>, IpcError> {
     event(node, service)?
         .listener_builder()
         .create()
@@ -240,5 +255,8 @@ pub fn wait_until(listener: &Listener<ipc::Service>, deadline_ns: u64) -> bool {
         return listener.try_wait(|_| {}).map(|n| n > 0).unwrap_or(false);
     }
     let timeout = core::time::Duration::from_nanos(deadline_ns - now);
-    listener.timed_wait(|_| {}, timeout).map(|n| n > 0).unwrap_or(false)
+    listener
+        .timed_wait(|_| {}, timeout)
+        .map(|n| n > 0)
+        .unwrap_or(false)
 }

@@ -31,7 +31,11 @@ pub fn bin(name: &str) -> PathBuf {
 pub fn unique_instance(tag: &str) -> String {
     static N: AtomicU32 = AtomicU32::new(0);
     let n = N.fetch_add(1, Ordering::Relaxed);
-    let tag: String = tag.chars().filter(|c| c.is_ascii_alphanumeric()).take(10).collect();
+    let tag: String = tag
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric())
+        .take(10)
+        .collect();
     format!("t{}{}x{}", tag, std::process::id(), n)
 }
 
@@ -59,7 +63,9 @@ pub fn sim_lock() -> SimLock {
 
 /// A scenario file from `tests/scenarios/`.
 pub fn scenario(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(name)
 }
 
 /// Writes a scenario text to a temp file and returns its path.
@@ -110,8 +116,16 @@ pub fn keel_sim(tag: &str, args: &[&str]) -> SimRun {
     let wall_s = t0.elapsed().as_secs_f64();
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(out.status.success(), "keel sim {args:?} failed ({}):\nstdout: {stdout}\nstderr: {stderr}", out.status);
+    assert!(
+        out.status.success(),
+        "keel sim {args:?} failed ({}):\nstdout: {stdout}\nstderr: {stderr}",
+        out.status
+    );
     let report: serde_json::Value = serde_json::from_str(stdout.trim())
         .unwrap_or_else(|e| panic!("keel sim printed no JSON ({e}):\n{stdout}\nstderr: {stderr}"));
-    SimRun { report, wall_s, stderr }
+    SimRun {
+        report,
+        wall_s,
+        stderr,
+    }
 }

@@ -10,16 +10,23 @@ fn malformed_config_error_names_the_field() {
     let p = std::env::temp_dir().join(format!("keel-bad-{}.toml", unique_instance("badcfg")));
     std::fs::write(&p, text).unwrap();
     for b in ["keel-hal", "keel-controller", "keel-plant"] {
-        let out = Command::new(bin(b)).args(["--config", p.to_str().unwrap()]).output().unwrap();
+        let out = Command::new(bin(b))
+            .args(["--config", p.to_str().unwrap()])
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{b} accepted a bad config");
-        assert!(err.contains("joint[1].can_id") && err.contains(p.to_str().unwrap()), "{b}: {err}");
+        assert!(
+            err.contains("joint[1].can_id") && err.contains(p.to_str().unwrap()),
+            "{b}: {err}"
+        );
     }
 }
 
 #[test]
 fn hal_without_motors_stops_naming_the_silent_joint() {
-    let text = ipc_types::robot::REFERENCE_ROBOT_TOML.replace("interface = \"vcan", "interface = \"shm:vcan");
+    let text = ipc_types::robot::REFERENCE_ROBOT_TOML
+        .replace("interface = \"vcan", "interface = \"shm:vcan");
     let instance = unique_instance("silent");
     let p = std::env::temp_dir().join(format!("keel-{instance}.toml"));
     std::fs::write(&p, text).unwrap();
@@ -29,5 +36,8 @@ fn hal_without_motors_stops_naming_the_silent_joint() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("left_hip_yaw") && err.contains("left_hip") && err.contains("CAN id 1"), "{err}");
+    assert!(
+        err.contains("left_hip_yaw") && err.contains("left_hip") && err.contains("CAN id 1"),
+        "{err}"
+    );
 }

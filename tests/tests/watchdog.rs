@@ -39,7 +39,12 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     let dir = std::env::temp_dir().join(format!("keel-{instance}"));
     std::fs::create_dir_all(&dir).unwrap();
     let cfg = dir.join("robot.toml");
-    std::fs::write(&cfg, ipc_types::robot::REFERENCE_ROBOT_TOML.replace("interface = \"vcan", "interface = \"shm:vcan")).unwrap();
+    std::fs::write(
+        &cfg,
+        ipc_types::robot::REFERENCE_ROBOT_TOML
+            .replace("interface = \"vcan", "interface = \"shm:vcan"),
+    )
+    .unwrap();
     let log = dir.join("frames.csv");
     let common = ["--config", cfg.to_str().unwrap(), "--instance", &instance];
 
@@ -56,7 +61,10 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
             .spawn()
             .unwrap()
     };
-    let mut procs = Kill(vec![spawn("keel-plant", &["--frame-log", log.to_str().unwrap()])]);
+    let mut procs = Kill(vec![spawn(
+        "keel-plant",
+        &["--frame-log", log.to_str().unwrap()],
+    )]);
     std::thread::sleep(Duration::from_millis(100));
     procs.0.push(spawn("keel-hal", &[]));
     procs.0.push(spawn("keel-controller", &[]));
@@ -72,7 +80,10 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
         }
         std::thread::sleep(Duration::from_micros(500));
     }
-    assert!(seen > 100, "the controller published only {seen} commands in 1.5 s");
+    assert!(
+        seen > 100,
+        "the controller published only {seen} commands in 1.5 s"
+    );
     let controller = procs.0.pop().unwrap();
     unsafe { libc::kill(controller.id() as i32, libc::SIGKILL) };
     let mut controller = controller;
@@ -106,22 +117,46 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
         .collect();
     let joints = 12;
     for j in 0..joints {
-        let after: Vec<&Frame> = frames.iter().filter(|f| f.joint == j && f.mono_ns > last_stamp).collect();
+        let after: Vec<&Frame> = frames
+            .iter()
+            .filter(|f| f.joint == j && f.mono_ns > last_stamp)
+            .collect();
         let first_damping = after.iter().position(|f| is_damping(f));
         let Some(k) = first_damping else {
-            panic!("joint {j}: no damping frame after the controller's last command ({} frames after it)", after.len());
+            panic!(
+                "joint {j}: no damping frame after the controller's last command ({} frames after it)",
+                after.len()
+            );
         };
         // Frames before it: the cycle carrying the last command, then the held cycles.
-        assert!(k <= 3, "joint {j}: damping came in hal tick {} after the last command", k + 1);
+        assert!(
+            k <= 3,
+            "joint {j}: damping came in hal tick {} after the last command",
+            k + 1
+        );
         let dt_ms = (after[k].mono_ns - last_stamp) as f64 / 1e6;
-        eprintln!("joint {j}: damping {} ticks, {dt_ms:.2} ms after the last command", k + 1);
+        eprintln!(
+            "joint {j}: damping {} ticks, {dt_ms:.2} ms after the last command",
+            k + 1
+        );
         // And from then on the joint stays damped while the controller is gone.
-        assert!(after[k..].iter().all(|f| is_damping(f)), "joint {j}: left damping without a controller");
+        assert!(
+            after[k..].iter().all(|f| is_damping(f)),
+            "joint {j}: left damping without a controller"
+        );
     }
     // No driver may go 25 ms without a frame (it would go limp, not damped).
     for j in 0..joints {
-        let times: Vec<u64> = frames.iter().filter(|f| f.joint == j).map(|f| f.mono_ns).collect();
+        let times: Vec<u64> = frames
+            .iter()
+            .filter(|f| f.joint == j)
+            .map(|f| f.mono_ns)
+            .collect();
         let worst = times.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0);
-        assert!(worst < 25_000_000, "joint {j}: {:.1} ms without a frame", worst as f64 / 1e6);
+        assert!(
+            worst < 25_000_000,
+            "joint {j}: {:.1} ms without a frame",
+            worst as f64 / 1e6
+        );
     }
 }

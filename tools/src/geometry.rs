@@ -30,5 +30,8 @@ pub fn cop_margin(t: &PlantTruth, g: &Geometry) -> f64 {
             pts.push([f.ankle_m[0] + dx, f.ankle_m[1] + dy]);
         }
     }
-    keel_controller::support::signed_distance_to_hull(&pts, t.cop_m)
+    // More than 8 corners cannot happen with two feet; treat it as no support.
+    keel_controller::support::ConvexPolygon::hull(&pts)
+        .map(|h| h.signed_distance(t.cop_m))
+        .unwrap_or(f64::NEG_INFINITY)
 }

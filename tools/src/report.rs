@@ -141,7 +141,12 @@ mod tests {
     use super::*;
 
     fn pt(t: f64, x: f64) -> TruthPoint {
-        TruthPoint { t, com: [x, 0.0], rest: [0.0, 0.0], margin: 0.05 }
+        TruthPoint {
+            t,
+            com: [x, 0.0],
+            rest: [0.0, 0.0],
+            margin: 0.05,
+        }
     }
 
     #[test]
@@ -150,7 +155,11 @@ mod tests {
         let pts: Vec<TruthPoint> = (0..4000)
             .map(|k| {
                 let t = k as f64 * 1e-3;
-                let x = if t < 1.0 { 0.0 } else { 0.04 * (-(2.0 * (t - 1.0))).exp() * (4.0 * (t - 1.0)).sin() };
+                let x = if t < 1.0 {
+                    0.0
+                } else {
+                    0.04 * (-(2.0 * (t - 1.0))).exp() * (4.0 * (t - 1.0)).sin()
+                };
                 pt(t, x)
             })
             .collect();
@@ -166,12 +175,18 @@ mod tests {
         let r = m.recovery_time_s.unwrap();
         assert!(r > 0.0 && r < 1.0, "{r}");
         // Never out of the band after the recovery time.
-        assert!(pts.iter().filter(|p| p.t > 1.1 + r + 1e-9).all(|p| p.com[0].abs() < 0.01));
+        assert!(
+            pts.iter()
+                .filter(|p| p.t > 1.1 + r + 1e-9)
+                .all(|p| p.com[0].abs() < 0.01)
+        );
     }
 
     #[test]
     fn run_ending_outside_the_band_is_not_recovered() {
-        let pts: Vec<TruthPoint> = (0..1000).map(|k| pt(k as f64 * 1e-3, k as f64 * 1e-4)).collect();
+        let pts: Vec<TruthPoint> = (0..1000)
+            .map(|k| pt(k as f64 * 1e-3, k as f64 * 1e-4))
+            .collect();
         let m = trajectory(&pts, &[(0.1, 0.2)]);
         assert!(!m.recovered);
         assert_eq!(m.recovery_time_s, None);

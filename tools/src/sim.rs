@@ -149,7 +149,8 @@ impl Daemons {
     }
 
     fn log_tail(&self, name: &str) -> String {
-        let text = std::fs::read_to_string(self.run_dir.join(format!("{name}.log"))).unwrap_or_default();
+        let text =
+            std::fs::read_to_string(self.run_dir.join(format!("{name}.log"))).unwrap_or_default();
         let lines: Vec<&str> = text.lines().collect();
         lines[lines.len().saturating_sub(15)..].join("\n")
     }
@@ -166,8 +167,13 @@ impl Drop for Daemons {
 /// fresh clone and never runs stale daemons).
 fn daemon_dir() -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the keel executable")?;
-    let dir = exe.parent().context("keel executable has no directory")?.to_path_buf();
-    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf);
+    let dir = exe
+        .parent()
+        .context("keel executable has no directory")?
+        .to_path_buf();
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(Path::to_path_buf);
     if let Some(ws) = workspace
         && dir.starts_with(ws.join("target"))
         && ws.join("Cargo.toml").exists()
@@ -175,8 +181,16 @@ fn daemon_dir() -> anyhow::Result<PathBuf> {
         let release = dir.ends_with("release");
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.current_dir(&ws)
-            .args(["build", "--quiet", "--bin", "keel-plant", "--bin", "keel-hal", "--bin", "keel-controller"]);
+        cmd.current_dir(&ws).args([
+            "build",
+            "--quiet",
+            "--bin",
+            "keel-plant",
+            "--bin",
+            "keel-hal",
+            "--bin",
+            "keel-controller",
+        ]);
         if release {
             cmd.arg("--release");
         }
@@ -187,7 +201,10 @@ fn daemon_dir() -> anyhow::Result<PathBuf> {
     }
     for b in ["keel-plant", "keel-hal", "keel-controller"] {
         if !dir.join(b).exists() {
-            bail!("`{b}` not found beside {} (install all four Keel binaries together)", exe.display());
+            bail!(
+                "`{b}` not found beside {} (install all four Keel binaries together)",
+                exe.display()
+            );
         }
     }
     Ok(dir)
@@ -199,7 +216,11 @@ fn interface_exists(name: &str) -> bool {
 
 /// Chooses the back-end and rewrites the interfaces accordingly; returns the effective config
 /// text, the backend's name and the one line that says what was chosen.
-fn choose_bus(robot_text: &str, robot: &RobotConfig, choice: BusChoice) -> anyhow::Result<(String, &'static str, String)> {
+fn choose_bus(
+    robot_text: &str,
+    robot: &RobotConfig,
+    choice: BusChoice,
+) -> anyhow::Result<(String, &'static str, String)> {
     let all_socketcan = robot.buses.iter().all(|b| !b.interface.starts_with("shm:"));
     let missing: Vec<&str> = robot
         .buses
@@ -211,18 +232,30 @@ fn choose_bus(robot_text: &str, robot: &RobotConfig, choice: BusChoice) -> anyho
         BusChoice::Shm => false,
         BusChoice::Socketcan => {
             if !missing.is_empty() {
-                bail!("--bus socketcan: interface(s) {} do not exist (this kernel may lack CAN; try scripts/vcan-vm)", missing.join(", "));
+                bail!(
+                    "--bus socketcan: interface(s) {} do not exist (this kernel may lack CAN; try scripts/vcan-vm)",
+                    missing.join(", ")
+                );
             }
             true
         }
         BusChoice::Auto => all_socketcan && missing.is_empty(),
     };
-    let names: Vec<&str> = robot.buses.iter().map(|b| b.interface.trim_start_matches("shm:")).collect();
-    let mut table: toml::Table = toml::from_str(robot_text).context("re-reading the robot config")?;
+    let names: Vec<&str> = robot
+        .buses
+        .iter()
+        .map(|b| b.interface.trim_start_matches("shm:"))
+        .collect();
+    let mut table: toml::Table =
+        toml::from_str(robot_text).context("re-reading the robot config")?;
     if let Some(toml::Value::Array(buses)) = table.get_mut("bus") {
         for (b, name) in buses.iter_mut().zip(&names) {
             if let Some(t) = b.as_table_mut() {
-                let iface = if use_socketcan { name.to_string() } else { format!("shm:{name}") };
+                let iface = if use_socketcan {
+                    name.to_string()
+                } else {
+                    format!("shm:{name}")
+                };
                 t.insert("interface".into(), toml::Value::String(iface));
             }
         }
@@ -237,7 +270,11 @@ fn choose_bus(robot_text: &str, robot: &RobotConfig, choice: BusChoice) -> anyho
             missing.join(", ")
         )
     };
-    Ok((toml::to_string(&table)?, if use_socketcan { "socketcan" } else { "shm" }, line))
+    Ok((
+        toml::to_string(&table)?,
+        if use_socketcan { "socketcan" } else { "shm" },
+        line,
+    ))
 }
 
 fn spawn(dir: &Path, run_dir: &Path, name: &'static str, args: &[String]) -> anyhow::Result<Child> {
@@ -260,17 +297,29 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         bail!("--duration must be a positive number of seconds, got {duration}");
     }
     let robot_text = match &args.config {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
         None => ipc_types::robot::REFERENCE_ROBOT_TOML.to_string(),
     };
-    let origin = args.config.as_ref().map(|p| p.display().to_string()).unwrap_or("<embedded reference robot>".into());
+    let origin = args
+        .config
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or("<embedded reference robot>".into());
     let robot = RobotConfig::from_toml(&robot_text, &origin)?;
     let scenario_text = match &args.scenario {
-        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        Some(p) => {
+            Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
+        }
         None if demo => Some(DEMO_SCENARIO_TOML.to_string()),
         None => None,
     };
-    let scenario_origin = args.scenario.as_ref().map(|p| p.display().to_string()).unwrap_or("<embedded demo scenario>".into());
+    let scenario_origin = args
+        .scenario
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or("<embedded demo scenario>".into());
     let pushes: Vec<(f64, f64)> = match &scenario_text {
         Some(t) => keel_plant::disturbance::Scenario::from_toml(t, &scenario_origin, 1e-3)?
             .pushes()
@@ -280,7 +329,10 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         None => Vec::new(),
     };
 
-    let instance = args.instance.clone().unwrap_or_else(|| format!("sim{}", std::process::id()));
+    let instance = args
+        .instance
+        .clone()
+        .unwrap_or_else(|| format!("sim{}", std::process::id()));
     let run_dir = match &args.run_dir {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("keel-{instance}")),
@@ -289,7 +341,12 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let (effective, bus_name, bus_line) = choose_bus(&robot_text, &robot, args.bus)?;
     let config_path = run_dir.join("robot.toml");
     std::fs::write(&config_path, &effective)?;
-    let mut common = vec!["--config".to_string(), config_path.display().to_string(), "--instance".into(), instance.clone()];
+    let mut common = vec![
+        "--config".to_string(),
+        config_path.display().to_string(),
+        "--instance".into(),
+        instance.clone(),
+    ];
     if args.lockstep {
         common.push("--lockstep".into());
     }
@@ -307,21 +364,42 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let dir = daemon_dir()?;
     eprintln!("{bus_line}");
     if demo {
-        eprintln!("demo: standing, a 50 N push forward at 3 s and sideways at 8 s, {DEMO_DURATION_S} s (Ctrl-C stops)");
+        eprintln!(
+            "demo: standing, a 50 N push forward at 3 s and sideways at 8 s, {DEMO_DURATION_S} s (Ctrl-C stops)"
+        );
     }
 
     // The monitor subscribes before the daemons start, so it misses nothing.
     let node = svc::node(&instance)?;
-    let truth_sub = svc::subscriber_buffered::<PlantTruth>(&node, svc::PLANT_TRUTH, svc::SUBSCRIBER_MAX_BUFFER)?;
-    let tel_sub = svc::subscriber_buffered::<ControllerTelemetry>(&node, svc::TELEMETRY, svc::SUBSCRIBER_MAX_BUFFER)?;
+    let truth_sub = svc::subscriber_buffered::<PlantTruth>(
+        &node,
+        svc::PLANT_TRUTH,
+        svc::SUBSCRIBER_MAX_BUFFER,
+    )?;
+    let tel_sub = svc::subscriber_buffered::<ControllerTelemetry>(
+        &node,
+        svc::TELEMETRY,
+        svc::SUBSCRIBER_MAX_BUFFER,
+    )?;
     let state_sub = svc::subscriber::<JointStateSample>(&node, svc::JOINT_STATE)?;
 
     let started = Instant::now();
-    let mut daemons = Daemons { children: Vec::new(), run_dir: run_dir.clone() };
-    daemons.children.push(("keel-plant", spawn(&dir, &run_dir, "keel-plant", &plant_args)?));
+    let mut daemons = Daemons {
+        children: Vec::new(),
+        run_dir: run_dir.clone(),
+    };
+    daemons.children.push((
+        "keel-plant",
+        spawn(&dir, &run_dir, "keel-plant", &plant_args)?,
+    ));
     std::thread::sleep(Duration::from_millis(100));
-    daemons.children.push(("keel-hal", spawn(&dir, &run_dir, "keel-hal", &common)?));
-    daemons.children.push(("keel-controller", spawn(&dir, &run_dir, "keel-controller", &common)?));
+    daemons
+        .children
+        .push(("keel-hal", spawn(&dir, &run_dir, "keel-hal", &common)?));
+    daemons.children.push((
+        "keel-controller",
+        spawn(&dir, &run_dir, "keel-controller", &common)?,
+    ));
 
     let mut wake = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let mut compute = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
@@ -370,11 +448,17 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
             break;
         }
         if let Some((name, st)) = daemons.exited() {
-            failure = Some(format!("{name} exited early ({st}); its log ends:\n{}", daemons.log_tail(name)));
+            failure = Some(format!(
+                "{name} exited early ({st}); its log ends:\n{}",
+                daemons.log_tail(name)
+            ));
             break;
         }
         if started.elapsed() > wall_limit {
-            failure = Some(format!("timed out after {:.0} s of wall time at simulated {sim_t:.2} s", started.elapsed().as_secs_f64()));
+            failure = Some(format!(
+                "timed out after {:.0} s of wall time at simulated {sim_t:.2} s",
+                started.elapsed().as_secs_f64()
+            ));
             break;
         }
         if interactive && last_status.elapsed() > Duration::from_millis(250) {
@@ -421,7 +505,11 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         fell_at_s: (truth.fell != 0).then_some(truth.fell_at_s),
         sim_time_s: truth.sim_time_s,
         wall_time_s: wall,
-        clock: if args.lockstep { "lockstep" } else { "realtime" },
+        clock: if args.lockstep {
+            "lockstep"
+        } else {
+            "realtime"
+        },
         ticks: tel.tick,
         overruns: tel.overruns,
         stale_ticks: tel.stale_ticks,
@@ -448,20 +536,51 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
 
 fn print_summary(r: &SimReport) {
     let t = &r.trajectory;
-    println!("keel sim: {:.2} s simulated in {:.2} s wall ({}, bus {})", r.sim_time_s, r.wall_time_s, r.clock, r.bus);
+    println!(
+        "keel sim: {:.2} s simulated in {:.2} s wall ({}, bus {})",
+        r.sim_time_s, r.wall_time_s, r.clock, r.bus
+    );
     match r.fell_at_s {
         Some(at) => println!("  FELL at {at:.2} s"),
         None => println!("  stood: no fall"),
     }
-    println!("  CoM error max {:.1} mm, ZMP margin min {:.1} mm, steady-state error {:.1} mm", t.com_error_max_m * 1e3, t.zmp_margin_min_m * 1e3, t.steady_state_error_m * 1e3);
+    println!(
+        "  CoM error max {:.1} mm, ZMP margin min {:.1} mm, steady-state error {:.1} mm",
+        t.com_error_max_m * 1e3,
+        t.zmp_margin_min_m * 1e3,
+        t.steady_state_error_m * 1e3
+    );
     match t.recovery_time_s {
-        Some(rt) => println!("  after the last push: recovered within 1 cm in {rt:.2} s; excursion {:.1} mm, overshoot {:.1} mm", t.max_excursion_m * 1e3, t.overshoot_m * 1e3),
-        None if t.max_excursion_m > 0.0 => println!("  after the last push: NOT recovered within 1 cm; excursion {:.1} mm", t.max_excursion_m * 1e3),
+        Some(rt) => println!(
+            "  after the last push: recovered within 1 cm in {rt:.2} s; excursion {:.1} mm, overshoot {:.1} mm",
+            t.max_excursion_m * 1e3,
+            t.overshoot_m * 1e3
+        ),
+        None if t.max_excursion_m > 0.0 => println!(
+            "  after the last push: NOT recovered within 1 cm; excursion {:.1} mm",
+            t.max_excursion_m * 1e3
+        ),
         None => {}
     }
-    println!("  controller: {} ticks, {} overruns, {} stale; wake-up p50/p99/max {:.0}/{:.0}/{:.0} µs, compute {:.0}/{:.0}/{:.0} µs",
-        r.ticks, r.overruns, r.stale_ticks, r.wakeup_latency_us.p50, r.wakeup_latency_us.p99, r.wakeup_latency_us.max,
-        r.compute_us.p50, r.compute_us.p99, r.compute_us.max);
-    println!("  hal: {} frames tx, {} rx, {} malformed, {} unknown, {} stale replies, {} watchdog trips",
-        r.frames_tx, r.frames_rx, r.frames_malformed, r.frames_unknown, r.stale_replies, r.watchdog_trips);
+    println!(
+        "  controller: {} ticks, {} overruns, {} stale; wake-up p50/p99/max {:.0}/{:.0}/{:.0} µs, compute {:.0}/{:.0}/{:.0} µs",
+        r.ticks,
+        r.overruns,
+        r.stale_ticks,
+        r.wakeup_latency_us.p50,
+        r.wakeup_latency_us.p99,
+        r.wakeup_latency_us.max,
+        r.compute_us.p50,
+        r.compute_us.p99,
+        r.compute_us.max
+    );
+    println!(
+        "  hal: {} frames tx, {} rx, {} malformed, {} unknown, {} stale replies, {} watchdog trips",
+        r.frames_tx,
+        r.frames_rx,
+        r.frames_malformed,
+        r.frames_unknown,
+        r.stale_replies,
+        r.watchdog_trips
+    );
 }

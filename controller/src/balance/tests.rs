@@ -163,10 +163,8 @@ fn push_run(params: &BalanceParams, axis: usize, force_n: f64, duration_s: f64) 
         if let Some(cop) = last_cop {
             // The plant's CoP of the previous period was made by the torques now measured; the
             // loads moved with the CoM by one period only.
-            for i in 0..2 {
-                run.zmp_estimate_error_m = run
-                    .zmp_estimate_error_m
-                    .max((tel.zmp_estimated_m[i] - cop[i]).abs());
+            for (est, made) in tel.zmp_estimated_m.iter().zip(cop) {
+                run.zmp_estimate_error_m = run.zmp_estimate_error_m.max((est - made).abs());
             }
         }
         run.min_zmp_margin_m = run.min_zmp_margin_m.min(tel.zmp_margin_m);
@@ -392,6 +390,18 @@ fn stance_joints_hold_the_rest_posture_and_ankles_are_pure_torque() {
                 }
             }
         }
+        assert_eq!(
+            cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad,
+            0.0
+        );
+    }
+    // A yawed hip reading is commanded back to zero.
+    let (mut q, qd) = plant.joint_state();
+    for leg in Leg::BOTH {
+        q[robot.joint_index(leg, JointKind::HipYaw)] = 0.1;
+    }
+    ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    for leg in Leg::BOTH {
         assert_eq!(
             cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad,
             0.0
@@ -669,6 +679,14 @@ fn params_default_to_the_documented_values() {
     );
     assert_eq!(p.velocity_source, VelocitySource::Filter);
     assert_eq!(
+        (
+            p.realtime.fifo_priority,
+            p.realtime.lock_memory,
+            p.realtime.cpu
+        ),
+        (75, true, None)
+    );
+    assert_eq!(
         with_controller("[controller]").unwrap(),
         BalanceParams::default()
     );
@@ -679,7 +697,7 @@ fn params_parse_every_field() {
     let p = with_controller(
         "[controller]\nrate_hz = 500.0\nq_position = 50.0\nq_velocity = 2.0\nr_zmp = 20.0\nstale_ticks = 5\n\
          velocity_cutoff_hz = 10.0\nvelocity_source = \"joint_velocities\"\ncop_margin_m = 0.01\n\
-         rest_offset_m = [0.02, -0.01]\n[controller.stance_gains.knee]\nkp_nm_per_rad = 300.0\nkd_nm_s_per_rad = 2.0",
+         rest_offset_m = [0.02, -0.01]\n[controller.realtime]\nfifo_priority = 10\ncpu = 1\n[controller.stance_gains.knee]\nkp_nm_per_rad = 300.0\nkd_nm_s_per_rad = 2.0",
     )
     .unwrap();
     assert_eq!(p.rate_hz, 500.0);
@@ -698,6 +716,15 @@ fn params_parse_every_field() {
         }
     );
     assert_eq!(p.stance_gains.hip_pitch, StanceGains::default().hip_pitch);
+    assert_eq!(
+        (
+            p.realtime.fifo_priority,
+            p.realtime.cpu,
+            p.realtime.lock_memory
+        ),
+        // A given table replaces the default whole: lock_memory falls back to false.
+        (10, Some(1), false)
+    );
 }
 
 #[test]
@@ -733,6 +760,16 @@ fn params_errors_name_the_field() {
             "[controller]\nstale_ticks = 0",
             "controller.stale_ticks",
             "≥ 1",
+        ),
+        (
+            "[controller]\n[controller.realtime]\nfifo_priority = 120",
+            "controller.realtime.fifo_priority",
+            "0..=99",
+        ),
+        (
+            "[controller]\n[controller.realtime]\npriority = 1",
+            "controller.realtime",
+            "priority",
         ),
         (
             "[controller]\nvelocity_cutoff_hz = 600.0",

@@ -145,12 +145,20 @@ impl<B: CanBus> BusSet<B> {
     /// Takes ownership of the buses (at most [`MAX_BUSES`]).
     pub fn new(buses: Vec<B>) -> Self {
         assert!(buses.len() <= MAX_BUSES, "at most {MAX_BUSES} buses");
-        let mut pollfds = [libc::pollfd { fd: -1, events: 0, revents: 0 }; MAX_BUSES];
+        let mut pollfds = [libc::pollfd {
+            fd: -1,
+            events: 0,
+            revents: 0,
+        }; MAX_BUSES];
         for (p, b) in pollfds.iter_mut().zip(&buses) {
             p.fd = b.wait_fd();
             p.events = libc::POLLIN;
         }
-        Self { buses, pollfds, next: 0 }
+        Self {
+            buses,
+            pollfds,
+            next: 0,
+        }
     }
 
     /// Number of buses.
@@ -182,7 +190,10 @@ impl<B: CanBus> BusSet<B> {
     /// latest; `Ok(None)` once the deadline has passed. Buses are served round-robin so a
     /// flooded bus cannot starve the others. Receive errors are returned with the bus index.
     /// allocates: no; blocks: until a frame or the deadline.
-    pub fn recv_until(&mut self, deadline_ns: u64) -> Result<Option<(usize, CanFrame)>, (usize, BusError)> {
+    pub fn recv_until(
+        &mut self,
+        deadline_ns: u64,
+    ) -> Result<Option<(usize, CanFrame)>, (usize, BusError)> {
         let n = self.buses.len();
         if n == 0 {
             return Ok(None);
@@ -215,7 +226,14 @@ impl<B: CanBus> BusSet<B> {
                 p.revents = 0;
             }
             // SAFETY: pollfds holds n initialised entries; ts and the null sigmask are valid.
-            let r = unsafe { libc::ppoll(self.pollfds.as_mut_ptr(), n as libc::nfds_t, &ts, std::ptr::null()) };
+            let r = unsafe {
+                libc::ppoll(
+                    self.pollfds.as_mut_ptr(),
+                    n as libc::nfds_t,
+                    &ts,
+                    std::ptr::null(),
+                )
+            };
             if r > 0 {
                 for i in 0..n {
                     if self.pollfds[i].revents != 0 {

@@ -6,6 +6,7 @@
 //! than act on old data; the hal's watchdog takes over if the controller itself goes silent.
 
 use crate::balance::{BalanceController, BalanceParams};
+use ipc_types::ring::ShmRing;
 use ipc_types::robot::RobotConfig;
 use ipc_types::services as svc;
 use ipc_types::{
@@ -43,6 +44,9 @@ pub enum RunError {
     /// iceoryx2.
     #[error(transparent)]
     Ipc(#[from] svc::IpcError),
+    /// The telemetry ring.
+    #[error(transparent)]
+    Ring(#[from] ipc_types::ring::RingError),
 }
 
 /// The per-tick part of the loop that does not touch IPC: freshness bookkeeping, the balance
@@ -93,6 +97,7 @@ impl Tick {
     /// published (not before the first complete state). allocates: no, blocks: no.
     pub fn step(&mut self, state: Option<&JointStateSample>) -> bool {
         let n = self.joint_count;
+        let mut stale_joints = false;
         let fresh = match state {
             Some(s) if s.header.seq != self.last_state_seq && s.joint_count as usize == n => {
                 self.last_state_seq = s.header.seq;
@@ -107,6 +112,7 @@ impl Tick {
                         self.tau[i] = s.joints[i].torque_nm;
                     }
                 }
+                stale_joints = !all_fresh;
                 all_fresh
             }
             _ => {
@@ -136,9 +142,10 @@ impl Tick {
                 }
             }
         } else if self.started {
-            // Missing or partly stale state: keep sending the last command unchanged (the hal
-            // keeps the drivers fed) and say so; never compute on old data.
-            if self.ticks_since_state >= self.stale_limit || state.is_some() {
+            // Stale joints, or no new state for `stale_ticks` ticks: keep sending the last
+            // command unchanged and say so; never compute on old data. (A tick that merely
+            // finds no new sample yet, within the limit, is phase jitter between two loops.)
+            if stale_joints || self.ticks_since_state >= self.stale_limit {
                 self.telemetry.mode = ControllerMode::Holding as u32;
                 self.telemetry.stale_ticks += 1;
             }
@@ -147,6 +154,11 @@ impl Tick {
         }
         self.command.state_seq = self.last_state_seq;
         self.started
+    }
+
+    /// Sequence number of the last joint-state sample taken.
+    pub fn last_state_seq(&self) -> u64 {
+        self.last_state_seq
     }
 
     /// The command to publish (after a `step` that returned true).
@@ -165,11 +177,15 @@ impl Tick {
 pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     let params = BalanceParams::from_robot(robot)?;
     let node = svc::node(&opts.instance)?;
-    let states = svc::subscriber::<JointStateSample>(&node, svc::JOINT_STATE)?;
+    let states = svc::BoardReader::<JointStateSample>::open(&node, svc::JOINT_STATE)?;
     let state_event = svc::listener(&node, svc::JOINT_STATE_EVENT)?;
-    let commands = svc::publisher::<JointCommandSample>(&node, svc::JOINT_COMMAND)?;
+    let commands = svc::BoardWriter::<JointCommandSample>::open(&node, svc::JOINT_COMMAND)?;
     let command_event = svc::notifier(&node, svc::JOINT_COMMAND_EVENT)?;
-    let telemetry = svc::publisher::<ControllerTelemetry>(&node, svc::TELEMETRY)?;
+    let telemetry = ShmRing::<ControllerTelemetry>::open(
+        &opts.instance,
+        svc::TELEMETRY_RING,
+        svc::STREAM_CAPACITY,
+    )?;
 
     let mut tick = Tick::new(robot, &params)?;
     let _rt = process::apply_realtime("keel-controller", &params.realtime);
@@ -189,28 +205,26 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
             Clock::RealTime => {
                 process::sleep_until(deadline);
                 let wake = ipc_types::monotonic_ns();
-                (wake, wake.saturating_sub(deadline), svc::latest(&states))
+                (wake, wake.saturating_sub(deadline), states.read())
             }
             Clock::Lockstep => {
-                let mut s = svc::latest(&states);
-                while s.is_none() && !process::terminate_requested() {
+                // The plant paces the loop: tick when the next state arrives.
+                let mut s = states.read();
+                while s.header.seq == tick.last_state_seq() && !process::terminate_requested() {
                     svc::wait_until(&state_event, ipc_types::monotonic_ns() + 100_000_000);
-                    s = svc::latest(&states);
+                    s = states.read();
                 }
                 let wake = ipc_types::monotonic_ns();
-                let lat = s
-                    .map(|s| wake.saturating_sub(s.header.stamp_ns))
-                    .unwrap_or(0);
-                (wake, lat, s)
+                (wake, wake.saturating_sub(s.header.stamp_ns), s)
             }
         };
         if process::terminate_requested() {
             break;
         }
-        let publish = tick.step(state.as_ref());
+        let publish = tick.step(Some(&state));
         if publish {
             seq += 1;
-            svc::publish(&commands, *tick.command(seq, ipc_types::monotonic_ns()));
+            commands.write(*tick.command(seq, ipc_types::monotonic_ns()));
             let _ = command_event.notify();
         }
         let done = ipc_types::monotonic_ns();
@@ -232,7 +246,7 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
             seq: t.tick,
             stamp_ns: done,
         };
-        svc::publish(&telemetry, *t);
+        telemetry.push(t);
     }
     tracing::info!("controller: termination requested, stopping");
     Ok(())

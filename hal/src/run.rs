@@ -73,9 +73,9 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     );
 
     let node = svc::node(&opts.instance)?;
-    let commands = svc::subscriber::<JointCommandSample>(&node, svc::JOINT_COMMAND)?;
+    let commands = svc::BoardReader::<JointCommandSample>::open(&node, svc::JOINT_COMMAND)?;
     let command_event = svc::listener(&node, svc::JOINT_COMMAND_EVENT)?;
-    let states = svc::publisher::<JointStateSample>(&node, svc::JOINT_STATE)?;
+    let states = svc::BoardWriter::<JointStateSample>::open(&node, svc::JOINT_STATE)?;
     let state_event = svc::notifier(&node, svc::JOINT_STATE_EVENT)?;
 
     let mut hal = Hal::new(robot, &cfg, BusSet::new(buses))?;
@@ -86,8 +86,17 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     let _rt = process::apply_realtime("keel-hal", &cfg.realtime);
     let period = cfg.period_ns();
     let lockstep_timeout = (cfg.lockstep_timeout_ms * 1e6) as u64;
-    svc::publish(&states, *hal.state());
+    states.write(*hal.state());
     let _ = state_event.notify();
+    // A command counts as fresh when its sequence number is new (the board keeps the last one).
+    let mut last_seq = commands.read().header.seq;
+    let mut newest = || {
+        let c = commands.read();
+        (c.header.seq != last_seq).then(|| {
+            last_seq = c.header.seq;
+            c
+        })
+    };
 
     let mut last_cycle = ipc_types::monotonic_ns();
     // The first wait allows a late controller; afterwards a command is due once per period.
@@ -100,13 +109,13 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
             Clock::RealTime if first => last_cycle + 100 * period,
             Clock::RealTime => last_cycle + period + period / 4,
         };
-        let mut fresh = svc::latest(&commands);
+        let mut fresh = newest();
         while fresh.is_none()
             && ipc_types::monotonic_ns() < wait_deadline
             && !process::terminate_requested()
         {
             svc::wait_until(&command_event, wait_deadline);
-            fresh = svc::latest(&commands);
+            fresh = newest();
         }
         if fresh.is_some() {
             first = false;
@@ -118,13 +127,13 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
         };
         let state = *hal.cycle(fresh.as_ref(), reply_deadline);
         last_cycle = start;
-        svc::publish(&states, state);
+        states.write(state);
         let _ = state_event.notify();
     }
     tracing::info!("hal: termination requested: damping, leaving motor mode");
     hal.shutdown(startup_timeout_ns);
     let mut last = *hal.state();
     last.hal_flags |= ipc_types::hal_flags::SHUTDOWN | ipc_types::hal_flags::DAMPING;
-    svc::publish(&states, last);
+    states.write(last);
     Ok(())
 }

@@ -9,6 +9,7 @@
 #![deny(missing_docs)]
 
 pub mod process;
+pub mod ring;
 pub mod robot;
 pub mod services;
 

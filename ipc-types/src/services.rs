@@ -10,8 +10,6 @@ use iceoryx2::config::Config;
 use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 /// Instance used when none is given.
@@ -25,16 +23,12 @@ pub const JOINT_COMMAND_EVENT: &str = "keel/joint_command/event";
 pub const JOINT_STATE: &str = "keel/joint_state";
 /// Event raised after each joint state sample.
 pub const JOINT_STATE_EVENT: &str = "keel/joint_state/event";
-/// Controller telemetry.
-pub const TELEMETRY: &str = "keel/controller/telemetry";
 /// Base velocity command (`/cmd_vel`).
 pub const CMD_VEL: &str = "keel/cmd_vel";
-/// Plant ground truth.
-pub const PLANT_TRUTH: &str = "keel/plant/truth";
 
-/// Frames of the emulated CAN bus named `bus` (the part after `shm:`).
+/// Ring carrying the frames of the emulated CAN bus named `bus` (the part after `shm:`).
 pub fn can_bus_frames(bus: &str) -> String {
-    format!("keel/can/{bus}/frames")
+    format!("can_{bus}")
 }
 
 /// Event raised after frames were written to the emulated CAN bus named `bus`.
@@ -42,17 +36,18 @@ pub fn can_bus_event(bus: &str) -> String {
     format!("keel/can/{bus}/event")
 }
 
-/// Most subscribers any Keel sample service accepts: the consumer, `keel sim`, a recorder and
-/// tests.
-pub const MAX_SUBSCRIBERS: usize = 8;
-/// Most publishers any Keel service accepts (a restarted process briefly overlaps its old port).
-pub const MAX_PUBLISHERS: usize = 4;
-/// Samples a daemon's subscriber buffers (it only ever wants the newest).
-pub const SUBSCRIBER_BUFFER: usize = 64;
-/// Largest buffer a subscriber may ask for: a monitor (`keel sim`, a recorder) that polls every
-/// few milliseconds of wall time keeps every sample of a lockstep run going many times faster
-/// than real time.
-pub const SUBSCRIBER_MAX_BUFFER: usize = 4096;
+/// Most readers a Keel blackboard or listeners an event service accepts: the consumer,
+/// `keel sim`, a recorder and tests.
+pub const MAX_READERS: usize = 8;
+/// Most notifiers an event service accepts (a restarted process briefly overlaps its old port).
+pub const MAX_NOTIFIERS: usize = 8;
+/// Ring capacity of the telemetry and truth streams: about 8 s of a 1 kHz stream, so a monitor
+/// that polls every few milliseconds of wall time keeps every sample of a lockstep run.
+pub const STREAM_CAPACITY: usize = 8192;
+/// Telemetry stream (ring) name.
+pub const TELEMETRY_RING: &str = "telemetry";
+/// Plant truth stream (ring) name.
+pub const TRUTH_RING: &str = "truth";
 
 /// Error of [`iceoryx_config`].
 #[derive(Debug, thiserror::Error)]
@@ -99,7 +94,7 @@ mod tests {
 
     #[test]
     fn bus_service_names_embed_the_bus() {
-        assert_eq!(can_bus_frames("vcan0"), "keel/can/vcan0/frames");
+        assert_eq!(can_bus_frames("vcan0"), "can_vcan0");
         assert_ne!(can_bus_frames("a"), can_bus_event("a"));
     }
 }
@@ -135,57 +130,109 @@ pub fn node(instance: &str) -> Result<Node<ipc::Service>, IpcError> {
         .map_err(|e| ipc_err("node", instance, e))
 }
 
-fn pubsub<T: core::fmt::Debug + ZeroCopySend + 'static>(
+/// The one entry key of a Keel blackboard.
+const ENTRY: u32 = 0;
+
+type Board = iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u32>;
+
+/// Creates blackboard `service` holding one `T`, or opens it when another process created it
+/// first; retries for a moment while a concurrent creation finishes.
+fn board<T: core::fmt::Debug + ZeroCopySend + Copy + Default + 'static>(
     node: &Node<ipc::Service>,
     service: &str,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-    IpcError,
-> {
+) -> Result<Board, IpcError> {
     let name: ServiceName = service
         .try_into()
         .map_err(|e| ipc_err("service name", service, e))?;
-    node.service_builder(&name)
-        .publish_subscribe::<T>()
-        .max_publishers(MAX_PUBLISHERS)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .subscriber_max_buffer_size(SUBSCRIBER_MAX_BUFFER)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| ipc_err("publish-subscribe service", service, e))
+    let mut last = String::new();
+    for _ in 0..200 {
+        match node
+            .service_builder(&name)
+            .blackboard_creator::<u32>()
+            .max_readers(MAX_READERS)
+            .add::<T>(ENTRY, T::default())
+            .create()
+        {
+            Ok(b) => return Ok(b),
+            Err(e) => last = format!("{e:?}"),
+        }
+        match node
+            .service_builder(&name)
+            .blackboard_opener::<u32>()
+            .max_readers(MAX_READERS)
+            .open()
+        {
+            Ok(b) => return Ok(b),
+            Err(e) => last = format!("{last}; open: {e:?}"),
+        }
+        std::thread::sleep(core::time::Duration::from_millis(10));
+    }
+    Err(ipc_err("blackboard", service, last))
 }
 
-/// A publisher on `service`, with Keel's uniform quality of service.
-pub fn publisher<T: core::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<ipc::Service>,
-    service: &str,
-) -> Result<Publisher<ipc::Service, T, ()>, IpcError> {
-    pubsub::<T>(node, service)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc_err("publisher", service, e))
+/// The single writer of a latest-value exchange (joint commands, joint states): an iceoryx2
+/// blackboard with one entry. Readers always see the newest complete sample; its header's
+/// sequence number tells them whether it is new. (Not publish-subscribe: in iceoryx2 0.10 every
+/// publisher loan heap-allocates, see [`crate::ring`].)
+pub struct BoardWriter<T: Copy + ZeroCopySend + core::fmt::Debug + 'static> {
+    entry: iceoryx2::port::writer::EntryHandleMut<ipc::Service, u32, T>,
+    _writer: iceoryx2::port::writer::Writer<ipc::Service, u32>,
+    _board: Board,
 }
 
-/// A subscriber on `service` buffering [`SUBSCRIBER_BUFFER`] samples (oldest dropped first).
-pub fn subscriber<T: core::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<ipc::Service>,
-    service: &str,
-) -> Result<Subscriber<ipc::Service, T, ()>, IpcError> {
-    subscriber_buffered(node, service, SUBSCRIBER_BUFFER)
+impl<T: Copy + ZeroCopySend + core::fmt::Debug + Default + 'static> BoardWriter<T> {
+    /// Opens the writer of `service` (creating the blackboard when needed).
+    pub fn open(node: &Node<ipc::Service>, service: &str) -> Result<Self, IpcError> {
+        let board = board::<T>(node, service)?;
+        let writer = board
+            .writer_builder()
+            .create()
+            .map_err(|e| ipc_err("blackboard writer", service, e))?;
+        let entry = writer
+            .entry::<T>(&ENTRY)
+            .map_err(|e| ipc_err("blackboard entry", service, e))?;
+        Ok(Self {
+            entry,
+            _writer: writer,
+            _board: board,
+        })
+    }
+
+    /// Replaces the value. allocates: no, blocks: no.
+    pub fn write(&self, value: T) {
+        self.entry.update_with_copy(value);
+    }
 }
 
-/// A subscriber on `service` buffering `buffer` samples (at most [`SUBSCRIBER_MAX_BUFFER`]).
-pub fn subscriber_buffered<T: core::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<ipc::Service>,
-    service: &str,
-    buffer: usize,
-) -> Result<Subscriber<ipc::Service, T, ()>, IpcError> {
-    pubsub::<T>(node, service)?
-        .subscriber_builder()
-        .buffer_size(buffer.clamp(1, SUBSCRIBER_MAX_BUFFER))
-        .create()
-        .map_err(|e| ipc_err("subscriber", service, e))
+/// A reader of a latest-value exchange.
+pub struct BoardReader<T: Copy + ZeroCopySend + core::fmt::Debug + 'static> {
+    entry: iceoryx2::port::reader::EntryHandle<ipc::Service, u32, T>,
+    _reader: iceoryx2::port::reader::Reader<ipc::Service, u32>,
+    _board: Board,
+}
+
+impl<T: Copy + ZeroCopySend + core::fmt::Debug + Default + 'static> BoardReader<T> {
+    /// Opens a reader of `service` (creating the blackboard when needed).
+    pub fn open(node: &Node<ipc::Service>, service: &str) -> Result<Self, IpcError> {
+        let board = board::<T>(node, service)?;
+        let reader = board
+            .reader_builder()
+            .create()
+            .map_err(|e| ipc_err("blackboard reader", service, e))?;
+        let entry = reader
+            .entry::<T>(&ENTRY)
+            .map_err(|e| ipc_err("blackboard entry", service, e))?;
+        Ok(Self {
+            entry,
+            _reader: reader,
+            _board: board,
+        })
+    }
+
+    /// The newest value. allocates: no, blocks: no.
+    pub fn read(&self) -> T {
+        *self.entry.get()
+    }
 }
 
 fn event(
@@ -197,8 +244,8 @@ fn event(
         .map_err(|e| ipc_err("service name", service, e))?;
     node.service_builder(&name)
         .event()
-        .max_listeners(MAX_SUBSCRIBERS)
-        .max_notifiers(MAX_PUBLISHERS)
+        .max_listeners(MAX_READERS)
+        .max_notifiers(MAX_NOTIFIERS)
         .open_or_create()
         .map_err(|e| ipc_err("event service", service, e))
 }
@@ -223,28 +270,6 @@ pub fn listener(
         .listener_builder()
         .create()
         .map_err(|e| ipc_err("listener", service, e))
-}
-
-/// Publishes one sample by copy into a loaned shared-memory slot. allocates: no, blocks: no.
-pub fn publish<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-    publisher: &Publisher<ipc::Service, T, ()>,
-    value: T,
-) -> bool {
-    match publisher.loan_uninit() {
-        Ok(s) => s.write_payload(value).send().is_ok(),
-        Err(_) => false,
-    }
-}
-
-/// Takes every pending sample and returns the newest. allocates: no, blocks: no.
-pub fn latest<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-    subscriber: &Subscriber<ipc::Service, T, ()>,
-) -> Option<T> {
-    let mut last = None;
-    while let Ok(Some(s)) = subscriber.receive() {
-        last = Some(*s);
-    }
-    last
 }
 
 /// Waits on `listener` until `deadline_ns` (`CLOCK_MONOTONIC`), draining its notifications;

@@ -8,8 +8,7 @@
 
 use crate::biped::{BipedModel, JointCommandJs, PlantParams};
 use crate::disturbance::Scenario;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::prelude::ipc;
+use ipc_types::ring::ShmRing;
 use ipc_types::robot::RobotConfig;
 use ipc_types::services as svc;
 use ipc_types::{FootTruth, Header, MAX_JOINTS, PlantTruth, process};
@@ -53,6 +52,9 @@ pub enum PlantError {
     /// iceoryx2.
     #[error(transparent)]
     Ipc(#[from] svc::IpcError),
+    /// The truth ring.
+    #[error(transparent)]
+    Ring(#[from] ipc_types::ring::RingError),
     /// The frame log.
     #[error("frame log: {0}")]
     Io(#[from] std::io::Error),
@@ -102,8 +104,8 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
         joint_of[j.bus][usize::from(j.can_id)] = (i + 1) as u8;
     }
 
-    let node = svc::node(&opts.instance)?;
-    let truth_pub = svc::publisher::<PlantTruth>(&node, svc::PLANT_TRUTH)?;
+    let truth_pub =
+        ShmRing::<PlantTruth>::open(&opts.instance, svc::TRUTH_RING, svc::STREAM_CAPACITY)?;
     let mut log = match &opts.frame_log {
         Some(p) => {
             let mut w = std::io::BufWriter::new(std::fs::File::create(p)?);
@@ -265,11 +267,7 @@ impl SimClock {
     }
 }
 
-fn publish_truth(
-    publisher: &Publisher<ipc::Service, PlantTruth, ()>,
-    model: &BipedModel,
-    sim: &mut SimClock,
-) {
+fn publish_truth(publisher: &ShmRing<PlantTruth>, model: &BipedModel, sim: &mut SimClock) {
     sim.seq += 1;
     let t = model.truth();
     let mut feet = [FootTruth::default(); 2];
@@ -282,29 +280,26 @@ fn publish_truth(
             reserved: [0; 7],
         };
     }
-    svc::publish(
-        publisher,
-        PlantTruth {
-            header: Header {
-                seq: sim.seq,
-                stamp_ns: ipc_types::monotonic_ns(),
-            },
-            sim_time_s: sim.time_s,
-            periods: sim.periods,
-            com_m: t.com_m,
-            com_vel_m_s: t.com_vel_m_s,
-            cop_m: t.cop_m,
-            external_force_n: sim.f_ext,
-            feet,
-            fell: u8::from(t.fell),
-            reserved: [0; 7],
-            fell_at_s: t.fell_at_s.unwrap_or(0.0),
-            command_frames: sim.command_frames,
-            damping_periods: sim.damping_periods,
-            limp_joints: t.limp_joints,
-            reserved2: 0,
+    publisher.push(&PlantTruth {
+        header: Header {
+            seq: sim.seq,
+            stamp_ns: ipc_types::monotonic_ns(),
         },
-    );
+        sim_time_s: sim.time_s,
+        periods: sim.periods,
+        com_m: t.com_m,
+        com_vel_m_s: t.com_vel_m_s,
+        cop_m: t.cop_m,
+        external_force_n: sim.f_ext,
+        feet,
+        fell: u8::from(t.fell),
+        reserved: [0; 7],
+        fell_at_s: t.fell_at_s.unwrap_or(0.0),
+        command_frames: sim.command_frames,
+        damping_periods: sim.damping_periods,
+        limp_joints: t.limp_joints,
+        reserved2: 0,
+    });
 }
 
 /// Every joint commanded to damping: kp = 0, kd > 0, τ within one torque quantisation step of 0.

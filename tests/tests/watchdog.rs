@@ -6,7 +6,7 @@ use ipc_types::JointCommandSample;
 use ipc_types::services as svc;
 use keel_tests::{bin, sim_lock, unique_instance};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 struct Kill(Vec<Child>);
 impl Drop for Kill {
@@ -49,7 +49,7 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     let common = ["--config", cfg.to_str().unwrap(), "--instance", &instance];
 
     let node = svc::node(&instance).unwrap();
-    let commands = svc::subscriber::<JointCommandSample>(&node, svc::JOINT_COMMAND).unwrap();
+    let commands = svc::BoardReader::<JointCommandSample>::open(&node, svc::JOINT_COMMAND).unwrap();
 
     let spawn = |name: &str, extra: &[&str]| -> Child {
         Command::new(bin(name))
@@ -69,17 +69,9 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     procs.0.push(spawn("keel-hal", &[]));
     procs.0.push(spawn("keel-controller", &[]));
 
-    // Let it balance for a while, tracking the controller's commands.
-    let t0 = Instant::now();
-    let mut seen = 0u64;
-    let mut last: Option<JointCommandSample> = None;
-    while t0.elapsed() < Duration::from_millis(1500) {
-        while let Ok(Some(c)) = commands.receive() {
-            seen += 1;
-            last = Some(*c);
-        }
-        std::thread::sleep(Duration::from_micros(500));
-    }
+    // Let it balance for a while.
+    std::thread::sleep(Duration::from_millis(1500));
+    let seen = commands.read().header.seq;
     assert!(
         seen > 100,
         "the controller published only {seen} commands in 1.5 s"
@@ -88,11 +80,8 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     unsafe { libc::kill(controller.id() as i32, libc::SIGKILL) };
     let mut controller = controller;
     controller.wait().unwrap();
-    // The newest command the controller ever published.
-    std::thread::sleep(Duration::from_millis(5));
-    while let Ok(Some(c)) = commands.receive() {
-        last = Some(*c);
-    }
+    // The newest command the controller ever published (the blackboard keeps it).
+    let last = Some(commands.read());
     std::thread::sleep(Duration::from_millis(300));
     drop(procs); // SIGTERM hal and plant; the plant flushes its log.
 

@@ -4,6 +4,7 @@
 use crate::report::{self, Percentiles, TruthPoint};
 use anyhow::{Context, bail};
 use hdrhistogram::Histogram;
+use ipc_types::ring::{Pop, ShmRing};
 use ipc_types::robot::RobotConfig;
 use ipc_types::services as svc;
 use ipc_types::{ControllerTelemetry, JointStateSample, PlantTruth};
@@ -110,6 +111,8 @@ pub struct SimReport {
     pub telemetry_samples: u64,
     /// Truth samples the monitor saw.
     pub truth_samples: u64,
+    /// Telemetry and truth samples the monitor missed (it fell a whole ring behind).
+    pub monitor_lost_samples: u64,
 }
 
 struct Daemons {
@@ -371,17 +374,14 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
 
     // The monitor subscribes before the daemons start, so it misses nothing.
     let node = svc::node(&instance)?;
-    let truth_sub = svc::subscriber_buffered::<PlantTruth>(
-        &node,
-        svc::PLANT_TRUTH,
-        svc::SUBSCRIBER_MAX_BUFFER,
-    )?;
-    let tel_sub = svc::subscriber_buffered::<ControllerTelemetry>(
-        &node,
-        svc::TELEMETRY,
-        svc::SUBSCRIBER_MAX_BUFFER,
-    )?;
-    let state_sub = svc::subscriber::<JointStateSample>(&node, svc::JOINT_STATE)?;
+    let mut truth_sub =
+        ShmRing::<PlantTruth>::open(&instance, svc::TRUTH_RING, svc::STREAM_CAPACITY)?
+            .into_reader();
+    let mut tel_sub =
+        ShmRing::<ControllerTelemetry>::open(&instance, svc::TELEMETRY_RING, svc::STREAM_CAPACITY)?
+            .into_reader();
+    let state_sub = svc::BoardReader::<JointStateSample>::open(&node, svc::JOINT_STATE)?;
+    let (mut lost_truth, mut lost_tel) = (0u64, 0u64);
 
     let started = Instant::now();
     let mut daemons = Daemons {
@@ -406,7 +406,6 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let mut points: Vec<TruthPoint> = Vec::with_capacity((duration * 1000.0) as usize + 16);
     let mut last_truth: Option<PlantTruth> = None;
     let mut last_tel: Option<ControllerTelemetry> = None;
-    let mut last_state: Option<JointStateSample> = None;
     let (mut n_tel, mut n_truth) = (0u64, 0u64);
     let wall_limit = Duration::from_secs_f64(duration + args.timeout);
     let mut last_status = Instant::now();
@@ -415,8 +414,15 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let geometry = robot.geometry.clone();
 
     loop {
-        while let Ok(Some(s)) = truth_sub.receive() {
-            let t = *s;
+        loop {
+            let t = match truth_sub.pop() {
+                Pop::Sample(t) => t,
+                Pop::Lost(n) => {
+                    lost_truth += n;
+                    continue;
+                }
+                Pop::Empty => break,
+            };
             n_truth += 1;
             points.push(TruthPoint {
                 t: t.sim_time_s,
@@ -426,17 +432,21 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
             });
             last_truth = Some(t);
         }
-        while let Ok(Some(s)) = tel_sub.receive() {
-            let t = *s;
+        loop {
+            let t = match tel_sub.pop() {
+                Pop::Sample(t) => t,
+                Pop::Lost(n) => {
+                    lost_tel += n;
+                    continue;
+                }
+                Pop::Empty => break,
+            };
             n_tel += 1;
             if t.tick > 0 {
                 let _ = wake.record(t.wakeup_latency_ns.max(1));
                 let _ = compute.record(t.compute_ns.max(1));
             }
             last_tel = Some(t);
-        }
-        if let Some(s) = svc::latest(&state_sub) {
-            last_state = Some(s);
         }
         let sim_t = last_truth.map(|t| t.sim_time_s).unwrap_or(0.0);
         if sim_t >= duration - 1e-9 {
@@ -482,14 +492,15 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     }
     // Let the last samples of the final period arrive, then stop the daemons.
     std::thread::sleep(Duration::from_millis(20));
-    while let Ok(Some(s)) = tel_sub.receive() {
+    while let Pop::Sample(t) = tel_sub.pop() {
         n_tel += 1;
-        last_tel = Some(*s);
+        last_tel = Some(t);
     }
-    if let Some(s) = svc::latest(&state_sub) {
-        last_state = Some(s);
-    }
+    let last_state = state_sub.read();
     daemons.stop();
+    drop(state_sub);
+    drop(node);
+    ipc_types::ring::remove_rings(&instance);
     let wall = started.elapsed().as_secs_f64();
     if interactive {
         eprintln!();
@@ -499,7 +510,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     }
     let truth = last_truth.context("the plant published no ground truth")?;
     let tel = last_tel.unwrap_or_default();
-    let counters = last_state.map(|s| s.counters).unwrap_or_default();
+    let counters = last_state.counters;
     let rep = SimReport {
         fell: truth.fell != 0,
         fell_at_s: (truth.fell != 0).then_some(truth.fell_at_s),
@@ -525,6 +536,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         bus: bus_name,
         telemetry_samples: n_tel,
         truth_samples: n_truth,
+        monitor_lost_samples: lost_tel + lost_truth,
     };
     if args.json {
         println!("{}", serde_json::to_string(&rep)?);

@@ -1,8 +1,9 @@
 //! The emulated CAN bus in shared memory, for kernels without SocketCAN (these machines and CI,
 //! reference §6).
 //!
-//! One iceoryx2 publish-subscribe service per bus carries every frame to every endpoint, as a
-//! wire does; an event service on the side wakes endpoints waiting in `ppoll`. Each endpoint tags
+//! One shared-memory ring per bus ([`ipc_types::ring`]) carries every frame to every endpoint, as
+//! a wire does, without allocating; an iceoryx2 event service on the side wakes endpoints waiting
+//! in `ppoll`. Each endpoint tags
 //! its frames with a random sender id and skips its own, matching SocketCAN's default of not
 //! receiving one's own frames. A slow reader loses its oldest frames (bounded receive buffer), as a
 //! controller's receive FIFO does.
@@ -12,9 +13,8 @@ use crate::frame::CanFrame;
 use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use ipc_types::ring::{Pop, RingReader, ShmRing};
 use std::os::fd::RawFd;
 
 /// Frames an endpoint buffers before the oldest are dropped.
@@ -23,8 +23,7 @@ pub const RX_BUFFER_FRAMES: usize = 512;
 pub const MAX_ENDPOINTS: usize = 8;
 
 /// A frame as it travels in shared memory.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
-#[type_name("keel::ShmCanFrame")]
+#[derive(Debug, Clone, Copy, Default)]
 #[repr(C)]
 pub struct ShmFrame {
     /// Sending endpoint's tag.
@@ -47,8 +46,8 @@ pub struct ShmFrame {
 pub struct ShmBus {
     interface: String,
     tag: u64,
-    publisher: Publisher<ipc::Service, ShmFrame, ()>,
-    subscriber: Subscriber<ipc::Service, ShmFrame, ()>,
+    ring: RingReader<ShmFrame>,
+    lost: u64,
     notifier: Notifier<ipc::Service>,
     listener: Listener<ipc::Service>,
     // Declared last: ports must drop before their node.
@@ -83,24 +82,14 @@ impl ShmBus {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| open_err(interface, "iceoryx2 node", e))?;
-        let frames_name: ServiceName = ipc_types::services::can_bus_frames(name)
-            .as_str()
-            .try_into()
-            .map_err(|e| open_err(interface, "service name", e))?;
+        let frames_name = ipc_types::services::can_bus_frames(name);
         let event_name: ServiceName = ipc_types::services::can_bus_event(name)
             .as_str()
             .try_into()
             .map_err(|e| open_err(interface, "service name", e))?;
-        let frames = node
-            .service_builder(&frames_name)
-            .publish_subscribe::<ShmFrame>()
-            .max_publishers(MAX_ENDPOINTS)
-            .max_subscribers(MAX_ENDPOINTS)
-            .subscriber_max_buffer_size(RX_BUFFER_FRAMES)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| open_err(interface, "frame service", e))?;
+        let ring = ShmRing::<ShmFrame>::open(instance, &frames_name, RX_BUFFER_FRAMES)
+            .map_err(|e| open_err(interface, "frame ring", e))?
+            .into_reader();
         let events = node
             .service_builder(&event_name)
             .event()
@@ -108,16 +97,6 @@ impl ShmBus {
             .max_notifiers(MAX_ENDPOINTS)
             .open_or_create()
             .map_err(|e| open_err(interface, "event service", e))?;
-        let publisher = frames
-            .publisher_builder()
-            .max_loaned_samples(4)
-            .create()
-            .map_err(|e| open_err(interface, "publisher", e))?;
-        let subscriber = frames
-            .subscriber_builder()
-            .buffer_size(RX_BUFFER_FRAMES)
-            .create()
-            .map_err(|e| open_err(interface, "subscriber", e))?;
         let notifier = events
             .notifier_builder()
             .create()
@@ -129,8 +108,8 @@ impl ShmBus {
         Ok(Self {
             interface: interface.to_string(),
             tag: endpoint_tag(),
-            publisher,
-            subscriber,
+            ring,
+            lost: 0,
             notifier,
             listener,
             _node: node,
@@ -138,10 +117,16 @@ impl ShmBus {
     }
 }
 
+impl ShmBus {
+    /// Frames this endpoint lost because it fell a whole ring behind.
+    pub fn frames_lost(&self) -> u64 {
+        self.lost
+    }
+}
+
 impl CanBus for ShmBus {
     fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
-        let sample = self.publisher.loan_uninit().map_err(|_| BusError::TxFull)?;
-        let sample = sample.write_payload(ShmFrame {
+        self.ring.push(&ShmFrame {
             sender: self.tag,
             stamp_ns: ipc_types::monotonic_ns(),
             id: frame.id,
@@ -150,17 +135,21 @@ impl CanBus for ShmBus {
             reserved: [0; 2],
             data: frame.data,
         });
-        sample.send().map_err(|_| BusError::Transport)?;
         self.notifier.notify().map_err(|_| BusError::Transport)?;
         Ok(())
     }
 
     fn try_recv(&mut self) -> Result<Option<CanFrame>, BusError> {
         loop {
-            let Some(sample) = self.subscriber.receive().map_err(|_| BusError::Transport)? else {
-                return Ok(None);
+            let f = match self.ring.pop() {
+                Pop::Empty => return Ok(None),
+                Pop::Lost(n) => {
+                    // An overrun receive FIFO: the frames are gone, as on a real controller.
+                    self.lost += n;
+                    continue;
+                }
+                Pop::Sample(f) => f,
             };
-            let f = *sample;
             if f.sender == self.tag {
                 continue;
             }

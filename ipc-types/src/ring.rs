@@ -1,0 +1,373 @@
+//! A broadcast ring in shared memory, for streams where every sample matters: CAN frames on the
+//! emulated bus, controller telemetry, plant ground truth.
+//!
+//! Why not iceoryx2 publish-subscribe: in iceoryx2 0.10 every `loan_uninit` heap-allocates a
+//! small reference-counted state (`ChunkMutSharedState::new` → `Rc::new`), and nothing may
+//! allocate on the controller's and hal's tick paths. This ring allocates nothing after `open`:
+//! writers claim a slot with one `fetch_add`, write it under a per-slot sequence word (a seqlock
+//! of atomic words, so readers never see a torn sample), and readers keep their own position. Any
+//! number of writers and readers, in any processes; a reader that falls a whole ring behind is told
+//! how many samples it lost. Wake-ups are separate (iceoryx2 events), so a reader can wait in
+//! `ppoll` together with other descriptors.
+
+use std::marker::PhantomData;
+use std::sync::atomic::{AtomicU64, Ordering, fence};
+
+const MAGIC: u64 = 0x4B45_454C_5249_4E47; // "KEELRING"
+const HEADER_WORDS: usize = 8;
+/// Largest sample a ring carries, bytes.
+pub const MAX_SAMPLE_BYTES: usize = 1024;
+
+/// Error opening a ring.
+#[derive(Debug, thiserror::Error)]
+#[error("shared-memory ring `{path}`: {reason}")]
+pub struct RingError {
+    /// The file under /dev/shm.
+    pub path: String,
+    /// What failed.
+    pub reason: String,
+}
+
+/// What [`RingReader::pop`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pop<T> {
+    /// The next sample.
+    Sample(T),
+    /// Nothing new.
+    Empty,
+    /// The reader fell this many samples behind and skipped them.
+    Lost(u64),
+}
+
+struct Mapping {
+    base: *mut AtomicU64,
+    len_bytes: usize,
+}
+
+impl Drop for Mapping {
+    fn drop(&mut self) {
+        // SAFETY: base/len come from a successful mmap.
+        unsafe { libc::munmap(self.base.cast(), self.len_bytes) };
+    }
+}
+
+/// One process's handle on a ring of `T` samples.
+pub struct ShmRing<T: Copy> {
+    map: Mapping,
+    capacity: u64,
+    slot_words: usize,
+    _t: PhantomData<T>,
+}
+
+/// A reader's position in a ring.
+pub struct RingReader<T: Copy> {
+    ring: ShmRing<T>,
+    next: u64,
+}
+
+/// The `/dev/shm` path of ring `name` of `instance`.
+pub fn ring_path(instance: &str, name: &str) -> String {
+    let clean: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    format!("/dev/shm/keel_{instance}_ring_{clean}")
+}
+
+/// Removes every ring file of `instance` (after a run).
+pub fn remove_rings(instance: &str) {
+    let prefix = format!("keel_{instance}_ring_");
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+impl<T: Copy> ShmRing<T> {
+    /// Opens (creating when absent) ring `name` of `instance` with room for `capacity` samples.
+    /// Every opener must agree on `T` and `capacity`.
+    pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
+        let path = ring_path(instance, name);
+        let err = |reason: String| RingError {
+            path: path.clone(),
+            reason,
+        };
+        let size = std::mem::size_of::<T>();
+        if size > MAX_SAMPLE_BYTES || capacity == 0 {
+            return Err(err(format!(
+                "sample of {size} bytes or capacity {capacity} unsupported"
+            )));
+        }
+        let slot_words = 1 + size.div_ceil(8);
+        let len_bytes = 8 * (HEADER_WORDS + slot_words * capacity);
+        let cpath = std::ffi::CString::new(path.clone()).map_err(|e| err(e.to_string()))?;
+        // SAFETY: plain syscalls on a path we own; the mapping is checked before use.
+        let base = unsafe {
+            let fd = libc::open(
+                cpath.as_ptr(),
+                libc::O_RDWR | libc::O_CREAT | libc::O_CLOEXEC,
+                0o600,
+            );
+            if fd < 0 {
+                return Err(err(format!("open: {}", std::io::Error::last_os_error())));
+            }
+            // Growing a fresh file zero-fills it, and all-zero is a valid empty ring.
+            let mut st: libc::stat = std::mem::zeroed();
+            libc::fstat(fd, &mut st);
+            if (st.st_size as usize) < len_bytes
+                && libc::ftruncate(fd, len_bytes as libc::off_t) != 0
+            {
+                let e = std::io::Error::last_os_error();
+                libc::close(fd);
+                return Err(err(format!("ftruncate: {e}")));
+            }
+            let p = libc::mmap(
+                std::ptr::null_mut(),
+                len_bytes,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED,
+                fd,
+                0,
+            );
+            libc::close(fd);
+            if p == libc::MAP_FAILED {
+                return Err(err(format!("mmap: {}", std::io::Error::last_os_error())));
+            }
+            p.cast::<AtomicU64>()
+        };
+        let ring = Self {
+            map: Mapping { base, len_bytes },
+            capacity: capacity as u64,
+            slot_words,
+            _t: PhantomData,
+        };
+        // Header: magic, slot words, capacity; whoever comes first writes them.
+        let geometry = [MAGIC, slot_words as u64, capacity as u64];
+        for (i, want) in geometry.iter().enumerate() {
+            match ring
+                .word(i)
+                .compare_exchange(0, *want, Ordering::AcqRel, Ordering::Acquire)
+            {
+                Ok(_) => {}
+                Err(have) if have == *want => {}
+                Err(have) => {
+                    return Err(err(format!(
+                        "exists with a different layout (header word {i} is {have:#x}, expected {want:#x}): a stale file from another version? remove it"
+                    )));
+                }
+            }
+        }
+        Ok(ring)
+    }
+
+    fn word(&self, i: usize) -> &AtomicU64 {
+        // SAFETY: callers stay within the mapping (header words and slot words).
+        unsafe { &*self.map.base.add(i) }
+    }
+
+    fn write_index(&self) -> &AtomicU64 {
+        self.word(3)
+    }
+
+    fn slot(&self, index: u64) -> usize {
+        HEADER_WORDS + (index % self.capacity) as usize * self.slot_words
+    }
+
+    /// Appends one sample. allocates: no, blocks: no.
+    pub fn push(&self, value: &T) {
+        let idx = self.write_index().fetch_add(1, Ordering::AcqRel);
+        let s = self.slot(idx);
+        let mut words = [0u64; MAX_SAMPLE_BYTES / 8];
+        // SAFETY: T is Copy plain data no larger than the buffer.
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                (value as *const T).cast::<u8>(),
+                words.as_mut_ptr().cast::<u8>(),
+                std::mem::size_of::<T>(),
+            );
+        }
+        self.word(s).store(2 * idx + 1, Ordering::Release);
+        fence(Ordering::Release);
+        for (k, w) in words[..self.slot_words - 1].iter().enumerate() {
+            self.word(s + 1 + k).store(*w, Ordering::Relaxed);
+        }
+        self.word(s).store(2 * idx + 2, Ordering::Release);
+    }
+
+    /// A reader positioned at the newest end: it sees samples pushed from now on.
+    pub fn into_reader(self) -> RingReader<T> {
+        let next = self.write_index().load(Ordering::Acquire);
+        RingReader { ring: self, next }
+    }
+}
+
+impl<T: Copy> RingReader<T> {
+    /// Appends one sample (a reader may write too, e.g. a bus endpoint). allocates: no.
+    pub fn push(&self, value: &T) {
+        self.ring.push(value);
+    }
+
+    /// The next sample, if any. allocates: no, blocks: no.
+    pub fn pop(&mut self) -> Pop<T> {
+        let r = &self.ring;
+        let written = r.write_index().load(Ordering::Acquire);
+        if self.next >= written {
+            return Pop::Empty;
+        }
+        if written - self.next > r.capacity {
+            let lost = written - r.capacity - self.next;
+            self.next = written - r.capacity;
+            return Pop::Lost(lost);
+        }
+        let s = r.slot(self.next);
+        let want = 2 * self.next + 2;
+        let before = r.word(s).load(Ordering::Acquire);
+        if before < want {
+            return Pop::Empty; // claimed but still being written
+        }
+        if before > want {
+            // Overwritten by a writer a whole ring ahead.
+            let lost = 1;
+            self.next += 1;
+            return Pop::Lost(lost);
+        }
+        let mut words = [0u64; MAX_SAMPLE_BYTES / 8];
+        for (k, w) in words[..r.slot_words - 1].iter_mut().enumerate() {
+            *w = r.word(s + 1 + k).load(Ordering::Relaxed);
+        }
+        fence(Ordering::Acquire);
+        if r.word(s).load(Ordering::Relaxed) != want {
+            self.next += 1;
+            return Pop::Lost(1);
+        }
+        self.next += 1;
+        // SAFETY: the words hold the bytes of a T written by push.
+        Pop::Sample(unsafe { std::ptr::read_unaligned(words.as_ptr().cast::<T>()) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    #[repr(C)]
+    struct S {
+        a: u64,
+        b: [f64; 5],
+        c: u8,
+    }
+
+    fn s(a: u64) -> S {
+        S {
+            a,
+            b: [a as f64; 5],
+            c: a as u8,
+        }
+    }
+
+    fn name(tag: &str) -> (String, String) {
+        // One instance per test: remove_rings at the end must not touch a parallel test's files.
+        (
+            format!("ringtest{}{tag}", std::process::id()),
+            tag.to_string(),
+        )
+    }
+
+    #[test]
+    fn samples_arrive_in_order_to_every_reader() {
+        let (i, n) = name("order");
+        let w = ShmRing::<S>::open(&i, &n, 16).unwrap();
+        let mut r1 = ShmRing::<S>::open(&i, &n, 16).unwrap().into_reader();
+        let mut r2 = ShmRing::<S>::open(&i, &n, 16).unwrap().into_reader();
+        for k in 1..=10 {
+            w.push(&s(k));
+        }
+        for r in [&mut r1, &mut r2] {
+            for k in 1..=10 {
+                assert_eq!(r.pop(), Pop::Sample(s(k)));
+            }
+            assert_eq!(r.pop(), Pop::Empty);
+        }
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_reader_a_whole_ring_behind_is_told_what_it_lost() {
+        let (i, n) = name("lost");
+        let w = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        let mut r = ShmRing::<S>::open(&i, &n, 8).unwrap().into_reader();
+        for k in 0..20 {
+            w.push(&s(k));
+        }
+        assert_eq!(r.pop(), Pop::Lost(12));
+        for k in 12..20 {
+            assert_eq!(r.pop(), Pop::Sample(s(k)));
+        }
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_new_reader_starts_at_the_newest_end() {
+        let (i, n) = name("late");
+        let w = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        w.push(&s(1));
+        let mut r = ShmRing::<S>::open(&i, &n, 8).unwrap().into_reader();
+        assert_eq!(r.pop(), Pop::Empty);
+        w.push(&s(2));
+        assert_eq!(r.pop(), Pop::Sample(s(2)));
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_ring_opened_with_another_layout_is_refused() {
+        let (i, n) = name("layout");
+        let _a = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        let e = ShmRing::<S>::open(&i, &n, 16).err().unwrap();
+        assert!(e.reason.contains("different layout"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn concurrent_writers_lose_nothing_and_never_tear_a_sample() {
+        let (i, n) = name("mpmc");
+        let mut r = ShmRing::<S>::open(&i, &n, 4096).unwrap().into_reader();
+        let writers: Vec<_> = (0..3u64)
+            .map(|w| {
+                let (i, n) = (i.clone(), n.clone());
+                std::thread::spawn(move || {
+                    let ring = ShmRing::<S>::open(&i, &n, 4096).unwrap();
+                    for k in 0..1000 {
+                        ring.push(&s(w * 1_000_000 + k));
+                    }
+                })
+            })
+            .collect();
+        let mut got = Vec::new();
+        while got.len() < 3000 {
+            match r.pop() {
+                Pop::Sample(x) => {
+                    assert_eq!(x, s(x.a), "torn sample");
+                    got.push(x.a);
+                }
+                Pop::Empty => std::thread::yield_now(),
+                Pop::Lost(k) => panic!("lost {k}"),
+            }
+        }
+        for w in writers {
+            w.join().unwrap();
+        }
+        for w in 0..3u64 {
+            let mine: Vec<u64> = got.iter().copied().filter(|a| a / 1_000_000 == w).collect();
+            assert_eq!(
+                mine,
+                (0..1000).map(|k| w * 1_000_000 + k).collect::<Vec<_>>(),
+                "writer {w} out of order"
+            );
+        }
+        remove_rings(&i);
+    }
+}

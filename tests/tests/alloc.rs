@@ -1,0 +1,203 @@
+//! Real-time discipline: 10 000 ticks of the hal's cycle and of the controller's tick, with the
+//! iceoryx2 publish/receive/notify calls of their process loops and real shared-memory CAN
+//! buses, allocate nothing. A counting global allocator counts the allocations of the ticking
+//! thread only (the emulated motor drivers answer from another thread, as the plant would).
+
+use ipc_types::ring::ShmRing;
+use ipc_types::robot::RobotConfig;
+use ipc_types::services as svc;
+use ipc_types::{ControllerTelemetry, JointCommandSample, JointStateSample};
+use keel_hal::bus::shm::ShmBus;
+use keel_hal::bus::{BusSet, CanBus};
+use keel_hal::config::HalConfig;
+use keel_hal::cycle::Hal;
+use keel_hal::mit::{self, MitRanges};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+struct Counting;
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if ARMED.with(|a| a.get()) {
+            ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if ARMED.with(|a| a.get()) {
+            ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn counted<R>(f: impl FnOnce() -> R) -> (R, u64) {
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    ARMED.with(|a| a.set(true));
+    let r = f();
+    ARMED.with(|a| a.set(false));
+    (r, ALLOCATIONS.load(Ordering::SeqCst) - before)
+}
+
+#[test]
+fn counting_allocator_sees_allocations_on_the_armed_thread() {
+    let (_, n) = counted(|| std::hint::black_box(vec![1u8; 16]));
+    assert_eq!(n, 1);
+}
+
+/// Emulated drivers: answer every command frame with a fixed reading, until told to stop.
+fn drivers(robot: RobotConfig, instance: String, stop: Arc<AtomicBool>, ready: Arc<AtomicBool>) {
+    let mut buses: Vec<ShmBus> = robot
+        .buses
+        .iter()
+        .map(|b| ShmBus::open(&b.interface, &instance).unwrap())
+        .collect();
+    ready.store(true, Ordering::SeqCst);
+    while !stop.load(Ordering::SeqCst) {
+        let mut idle = true;
+        for (b, bus) in buses.iter_mut().enumerate() {
+            while let Ok(Some(f)) = bus.try_recv() {
+                idle = false;
+                if let Some(j) = robot
+                    .joints
+                    .iter()
+                    .find(|j| j.bus == b && f.standard_id() == Some(j.can_id))
+                {
+                    let r = MitRanges::from(&j.motor);
+                    // Nominal standing posture in motor space, so the controller balances.
+                    let q = nominal(&robot, j);
+                    let reply = mit::encode_reply(
+                        robot.buses[b].host_id,
+                        j.can_id as u8,
+                        j.to_motor_position(q),
+                        0.0,
+                        0.0,
+                        &r,
+                        8,
+                        [0, 0],
+                    );
+                    let _ = bus.send(&reply);
+                }
+            }
+        }
+        if idle {
+            std::thread::yield_now();
+        }
+    }
+}
+
+fn nominal(robot: &RobotConfig, j: &ipc_types::robot::Joint) -> f64 {
+    let g = &robot.geometry;
+    let ankle = nalgebra::Vector3::new(
+        0.0,
+        j.leg.side() * g.hip_width_m / 2.0,
+        -(g.com_height_m - g.ankle_height_m),
+    );
+    keel_plant::kinematics::flat_foot_ik(g, j.leg, &ankle)
+        .unwrap()
+        .0[j.kind as usize]
+}
+
+#[test]
+fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
+    let instance = keel_tests::unique_instance("alloc");
+    let robot = RobotConfig::reference().with_interfaces(|b| format!("shm:{}", b.interface));
+    let stop = Arc::new(AtomicBool::new(false));
+    let ready = Arc::new(AtomicBool::new(false));
+    let responder = {
+        let (r, i, s, rd) = (robot.clone(), instance.clone(), stop.clone(), ready.clone());
+        std::thread::spawn(move || drivers(r, i, s, rd))
+    };
+    while !ready.load(Ordering::SeqCst) {
+        std::thread::yield_now();
+    }
+
+    // hal side
+    let cfg = HalConfig::from_robot(&robot).unwrap();
+    let buses: Vec<ShmBus> = robot
+        .buses
+        .iter()
+        .map(|b| ShmBus::open(&b.interface, &instance).unwrap())
+        .collect();
+    let mut hal = Hal::new(&robot, &cfg, BusSet::new(buses)).unwrap();
+    hal.start(50_000_000, 20, &robot).unwrap();
+    // controller side
+    let params = keel_controller::balance::BalanceParams::from_robot(&robot).unwrap();
+    let mut tick = keel_controller::run::Tick::new(&robot, &params).unwrap();
+
+    let node = svc::node(&instance).unwrap();
+    let cmd_pub = svc::BoardWriter::<JointCommandSample>::open(&node, svc::JOINT_COMMAND).unwrap();
+    let cmd_notify = svc::notifier(&node, svc::JOINT_COMMAND_EVENT).unwrap();
+    let cmd_sub = svc::BoardReader::<JointCommandSample>::open(&node, svc::JOINT_COMMAND).unwrap();
+    let cmd_listen = svc::listener(&node, svc::JOINT_COMMAND_EVENT).unwrap();
+    let state_pub = svc::BoardWriter::<JointStateSample>::open(&node, svc::JOINT_STATE).unwrap();
+    let state_notify = svc::notifier(&node, svc::JOINT_STATE_EVENT).unwrap();
+    let state_sub = svc::BoardReader::<JointStateSample>::open(&node, svc::JOINT_STATE).unwrap();
+    let tel_pub =
+        ShmRing::<ControllerTelemetry>::open(&instance, svc::TELEMETRY_RING, svc::STREAM_CAPACITY)
+            .unwrap();
+    let mut seq = 0u64;
+
+    // The same calls the hal's and the controller's process loops make per tick.
+    let mut one_tick = |seq: &mut u64| {
+        // hal: newest command, one cycle, publish the state.
+        svc::wait_until(&cmd_listen, ipc_types::monotonic_ns());
+        let cmd = cmd_sub.read();
+        let state = *hal.cycle(
+            Some(&cmd).filter(|c| c.header.seq != 0),
+            ipc_types::monotonic_ns() + 20_000_000,
+        );
+        state_pub.write(state);
+        let _ = state_notify.notify();
+        // controller: newest state, one tick, publish command and telemetry.
+        let s = state_sub.read();
+        if tick.step(Some(&s)) {
+            *seq += 1;
+            cmd_pub.write(*tick.command(*seq, ipc_types::monotonic_ns()));
+            let _ = cmd_notify.notify();
+        }
+        tel_pub.push(tick.telemetry_mut());
+        state
+    };
+    // Warm-up: connections between ports are established on first use.
+    for _ in 0..200 {
+        one_tick(&mut seq);
+    }
+    let (last, n) = counted(|| {
+        let mut last = None;
+        for _ in 0..10_000 {
+            last = Some(one_tick(&mut seq));
+        }
+        last
+    });
+    stop.store(true, Ordering::SeqCst);
+    responder.join().unwrap();
+    ipc_types::ring::remove_rings(&instance);
+    let last = last.unwrap();
+    // The loop really ran: every joint answered, commands flowed, and the controller balanced.
+    assert!(
+        last.counters.frames_rx >= 12 * 10_000,
+        "{:?}",
+        last.counters
+    );
+    assert_eq!(last.counters.watchdog_trips, 0);
+    assert!(seq >= 10_000);
+    assert_eq!(
+        ipc_types::ControllerMode::from_u32(tick.telemetry_mut().mode),
+        ipc_types::ControllerMode::Balancing
+    );
+    assert_eq!(n, 0, "{n} allocations in 10 000 hal + controller ticks");
+}

@@ -273,15 +273,30 @@ pub fn listener(
 }
 
 /// Waits on `listener` until `deadline_ns` (`CLOCK_MONOTONIC`), draining its notifications;
-/// returns true when notified. blocks: until notified or the deadline.
+/// returns true when notified. Uses `ppoll` on the listener's descriptor: iceoryx2's own
+/// `timed_wait` oversleeps short timeouts by milliseconds, too coarse for a 1 ms watchdog.
+/// allocates: no; blocks: until notified or the deadline.
 pub fn wait_until(listener: &Listener<ipc::Service>, deadline_ns: u64) -> bool {
-    let now = crate::monotonic_ns();
-    if now >= deadline_ns {
-        return listener.try_wait(|_| {}).map(|n| n > 0).unwrap_or(false);
+    loop {
+        if listener.try_wait(|_| {}).map(|n| n > 0).unwrap_or(false) {
+            return true;
+        }
+        let now = crate::monotonic_ns();
+        if now >= deadline_ns {
+            return false;
+        }
+        let wait = deadline_ns - now;
+        let ts = libc::timespec {
+            tv_sec: (wait / 1_000_000_000) as libc::time_t,
+            tv_nsec: (wait % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: the descriptor belongs to the listener, which outlives this call.
+        let mut pfd = libc::pollfd {
+            fd: unsafe { listener.file_descriptor().native_handle() },
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, a valid timespec and no signal mask.
+        unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
     }
-    let timeout = core::time::Duration::from_nanos(deadline_ns - now);
-    listener
-        .timed_wait(|_| {}, timeout)
-        .map(|n| n > 0)
-        .unwrap_or(false)
 }

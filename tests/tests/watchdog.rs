@@ -117,17 +117,14 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
                 after.len()
             );
         };
-        // Frames before it: the cycle carrying the last command, then the held cycles.
+        // Frames before it: the cycle carrying the last command, then the held cycles; so
+        // damping comes on hal tick k after the one that carried the last command.
         assert!(
             k <= 3,
-            "joint {j}: damping came in hal tick {} after the last command",
-            k + 1
+            "joint {j}: damping came {k} hal ticks after the last command's"
         );
         let dt_ms = (after[k].mono_ns - last_stamp) as f64 / 1e6;
-        eprintln!(
-            "joint {j}: damping {} ticks, {dt_ms:.2} ms after the last command",
-            k + 1
-        );
+        eprintln!("joint {j}: damping {k} hal ticks ({dt_ms:.2} ms) after the last command");
         // And from then on the joint stays damped while the controller is gone.
         assert!(
             after[k..].iter().all(|f| is_damping(f)),

@@ -251,3 +251,98 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     tracing::info!("controller: termination requested, stopping");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::JointState;
+    use ipc_types::robot::{Leg, RobotConfig};
+
+    /// A joint-state sample of the nominal standing posture, all joints fresh.
+    fn standing(robot: &RobotConfig, seq: u64) -> JointStateSample {
+        let g = &robot.geometry;
+        let fk = crate::kinematics::LegGeometry::new(g);
+        let mut s = JointStateSample {
+            joint_count: robot.joints.len() as u32,
+            ..Default::default()
+        };
+        s.header.seq = seq;
+        for leg in Leg::BOTH {
+            let sole =
+                nalgebra::Vector3::new(0.0, leg.side() * g.hip_width_m / 2.0, -g.com_height_m);
+            let q = fk.inverse(leg, &sole, 0.0).unwrap();
+            for (k, kind) in ipc_types::robot::JointKind::CHAIN.iter().enumerate() {
+                s.joints[robot.joint_index(leg, *kind)] = JointState {
+                    position_rad: q[k],
+                    ..Default::default()
+                };
+            }
+        }
+        s
+    }
+
+    fn tick() -> (RobotConfig, Tick) {
+        let r = RobotConfig::reference();
+        let p = BalanceParams::from_robot(&r).unwrap();
+        let t = Tick::new(&r, &p).unwrap();
+        (r, t)
+    }
+
+    fn mode(t: &mut Tick) -> ControllerMode {
+        ControllerMode::from_u32(t.telemetry_mut().mode)
+    }
+
+    #[test]
+    fn waits_for_a_first_state_before_commanding() {
+        let (_, mut t) = tick();
+        assert!(!t.step(None));
+        assert_eq!(mode(&mut t), ControllerMode::Starting);
+    }
+
+    #[test]
+    fn balances_on_fresh_states() {
+        let (r, mut t) = tick();
+        for seq in 1..=5 {
+            assert!(t.step(Some(&standing(&r, seq))));
+            assert_eq!(mode(&mut t), ControllerMode::Balancing);
+        }
+        assert_eq!(t.command(1, 0).state_seq, 5);
+    }
+
+    #[test]
+    fn holds_after_stale_ticks_without_a_new_state() {
+        let (r, mut t) = tick();
+        let s = standing(&r, 1);
+        t.step(Some(&s));
+        let before = t.command(1, 0).joints;
+        // The same sample again is no new data: within the limit it is phase jitter...
+        t.step(Some(&s));
+        t.step(Some(&s));
+        assert_eq!(mode(&mut t), ControllerMode::Balancing);
+        // ...at the limit (3 ticks) the controller holds and says so.
+        t.step(Some(&s));
+        assert_eq!(mode(&mut t), ControllerMode::Holding);
+        assert_eq!(t.telemetry_mut().stale_ticks, 1);
+        assert_eq!(
+            t.command(2, 0).joints,
+            before,
+            "holding resends the last command unchanged"
+        );
+        // A new sample resumes balancing.
+        t.step(Some(&standing(&r, 2)));
+        assert_eq!(mode(&mut t), ControllerMode::Balancing);
+    }
+
+    #[test]
+    fn a_stale_joint_makes_it_hold_at_once() {
+        let (r, mut t) = tick();
+        t.step(Some(&standing(&r, 1)));
+        let before = t.command(1, 0).joints;
+        let mut s = standing(&r, 2);
+        s.joints[3].position_rad += 0.2; // must not be acted on
+        s.joints[3].status = JointStatus::Stale as u8;
+        t.step(Some(&s));
+        assert_eq!(mode(&mut t), ControllerMode::Holding);
+        assert_eq!(t.command(2, 0).joints, before);
+    }
+}

@@ -111,7 +111,7 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
             let mut w = std::io::BufWriter::new(std::fs::File::create(p)?);
             writeln!(
                 w,
-                "mono_ns,sim_time_s,joint,kp,kd,position_rad,velocity_rad_s,torque_nm"
+                "mono_ns,sim_time_s,joint,kp,kd,position_rad,velocity_rad_s,torque_nm,kind"
             )?;
             Some(w)
         }
@@ -165,6 +165,20 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
         let d = &mut drivers[j];
         model.mark_frame(j);
         if let Some(s) = mit::parse_special(&frame) {
+            if let Some(w) = log.as_mut() {
+                let kind = match s {
+                    Special::EnterMotorMode => "enter_motor_mode",
+                    Special::ExitMotorMode => "exit_motor_mode",
+                    Special::SetZero => "set_zero",
+                };
+                let _ = writeln!(
+                    w,
+                    "{},{:.6},{},0,0,0,0,0,{kind}",
+                    ipc_types::monotonic_ns(),
+                    sim.time_s,
+                    j
+                );
+            }
             match s {
                 Special::EnterMotorMode => d.motor_mode = true,
                 Special::ExitMotorMode => {
@@ -194,7 +208,7 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
             if let Some(w) = log.as_mut() {
                 let _ = writeln!(
                     w,
-                    "{},{:.6},{},{},{},{},{},{}",
+                    "{},{:.6},{},{},{},{},{},{},command",
                     ipc_types::monotonic_ns(),
                     sim.time_s,
                     j,

@@ -1,6 +1,7 @@
 //! Killing `keel-controller` mid-run on the real-time clock: the plant must receive damping
 //! commands (kp = 0, kd > 0, τ = 0) for every joint within three hal ticks of the controller's
-//! last command, and never go without frames long enough for a driver to go limp.
+//! last command, and never go without frames long enough for a driver to go limp. Then SIGTERM
+//! to the hal: it leaves motor mode on every joint and exits 0.
 
 use ipc_types::JointCommandSample;
 use ipc_types::services as svc;
@@ -83,7 +84,12 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     // The newest command the controller ever published (the blackboard keeps it).
     let last = Some(commands.read());
     std::thread::sleep(Duration::from_millis(300));
-    drop(procs); // SIGTERM hal and plant; the plant flushes its log.
+    // SIGTERM to the hal: it damps, leaves motor mode and exits 0 while the plant still answers.
+    let mut hal = procs.0.pop().unwrap();
+    unsafe { libc::kill(hal.id() as i32, libc::SIGTERM) };
+    let status = hal.wait().unwrap();
+    assert!(status.success(), "keel-hal exited with {status} on SIGTERM");
+    drop(procs); // SIGTERM the plant; it flushes its log.
 
     let last_stamp = match last {
         Some(c) => c.header.stamp_ns,
@@ -93,6 +99,7 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     let frames: Vec<Frame> = text
         .lines()
         .skip(1)
+        .filter(|l| l.ends_with(",command"))
         .map(|l| {
             let v: Vec<&str> = l.split(',').collect();
             Frame {
@@ -129,6 +136,18 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
         assert!(
             after[k..].iter().all(|f| is_damping(f)),
             "joint {j}: left damping without a controller"
+        );
+    }
+    // The hal's SIGTERM shutdown left motor mode on every joint, last.
+    for j in 0..joints {
+        let last = text
+            .lines()
+            .filter(|l| l.split(',').nth(2) == Some(&j.to_string()))
+            .last()
+            .unwrap_or("");
+        assert!(
+            last.ends_with(",exit_motor_mode"),
+            "joint {j}: last frame `{last}`"
         );
     }
     // No driver may go 25 ms without a frame (it would go limp, not damped).

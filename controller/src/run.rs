@@ -14,14 +14,7 @@ use ipc_types::{
     MAX_JOINTS, process,
 };
 
-/// Pacing of the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Clock {
-    /// Absolute wall-clock deadlines at the configured rate.
-    RealTime,
-    /// One tick per new joint-state sample (the plant paces the loop).
-    Lockstep,
-}
+pub use ipc_types::process::Clock;
 
 /// Process options.
 #[derive(Debug, Clone)]

@@ -10,14 +10,7 @@ use ipc_types::robot::RobotConfig;
 use ipc_types::services::{self as svc};
 use ipc_types::{JointCommandSample, JointStateSample};
 
-/// How the hal is paced.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Clock {
-    /// Wall clock: the watchdog counts periods of real time.
-    RealTime,
-    /// Lockstep with a simulator: the watchdog counts `lockstep_timeout_ms` waits.
-    Lockstep,
-}
+pub use ipc_types::process::Clock;
 
 /// Process options from the command line.
 #[derive(Debug, Clone)]

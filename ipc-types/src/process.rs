@@ -109,3 +109,51 @@ pub fn sleep_until(deadline_ns: u64) {
         );
     }
 }
+
+/// How a daemon is paced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clock {
+    /// Wall clock: fixed-rate deadlines, watchdogs count real periods.
+    RealTime,
+    /// Lockstep with the simulator: simulated time advances one period per complete command
+    /// set; the controller ticks per joint-state sample, and wall-clock waits only guard
+    /// against a dead peer.
+    Lockstep,
+}
+
+/// The command-line arguments every Keel daemon takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DaemonArgs {
+    /// Robot config (TOML); the embedded reference robot when absent.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+    /// Shared-memory instance, to run several robots side by side.
+    #[arg(long, default_value = crate::services::DEFAULT_INSTANCE)]
+    pub instance: String,
+    /// Lockstep with the simulator instead of the wall clock.
+    #[arg(long)]
+    pub lockstep: bool,
+}
+
+impl DaemonArgs {
+    /// The pacing these arguments ask for.
+    pub fn clock(&self) -> Clock {
+        if self.lockstep {
+            Clock::Lockstep
+        } else {
+            Clock::RealTime
+        }
+    }
+}
+
+/// Daemon start-up common to all: logging to stderr (`RUST_LOG`, default info) and the
+/// termination-signal handler.
+pub fn init_daemon() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    install_termination_handler();
+}

@@ -16,14 +16,7 @@ use keel_hal::bus::{AnyBus, BusSet};
 use keel_hal::mit::{self, MitRanges, Special};
 use std::io::Write;
 
-/// Pacing of the plant.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Clock {
-    /// One period of simulated time per period of wall time.
-    RealTime,
-    /// One period per complete command set.
-    Lockstep,
-}
+pub use ipc_types::process::Clock;
 
 /// Plant process options.
 #[derive(Debug, Clone)]

@@ -142,8 +142,7 @@ fn killing_the_controller_damps_every_joint_within_three_ticks() {
     for j in 0..joints {
         let last = text
             .lines()
-            .filter(|l| l.split(',').nth(2) == Some(&j.to_string()))
-            .last()
+            .rfind(|l| l.split(',').nth(2) == Some(&j.to_string()))
             .unwrap_or("");
         assert!(
             last.ends_with(",exit_motor_mode"),

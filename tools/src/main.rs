@@ -1,5 +1,6 @@
 //! `keel`: the Keel command line. `keel sim` launches a simulated robot.
 
+mod candump;
 mod geometry;
 mod report;
 mod sim;
@@ -18,12 +19,15 @@ struct Cli {
 enum Cmd {
     /// Run a simulated robot: plant, hal and controller as child processes.
     Sim(sim::SimArgs),
+    /// Check `candump -L` logs of a run against the robot config.
+    CandumpCheck(candump::CandumpArgs),
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.command {
         Cmd::Sim(a) => sim::run(a).map(|_| ()),
+        Cmd::CandumpCheck(a) => candump::run(a),
     };
     if let Err(e) = result {
         eprintln!("keel: {e:#}");

@@ -128,7 +128,12 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
         let _ = state_event.notify();
     }
     tracing::info!("hal: termination requested: damping, leaving motor mode");
-    hal.shutdown(startup_timeout_ns);
+    // In lockstep the simulated drivers may answer slowly (e.g. under emulation): wait as long
+    // as for any lockstep reply, so every shutdown frame is answered before we go.
+    hal.shutdown(match opts.clock {
+        Clock::Lockstep => lockstep_timeout,
+        Clock::RealTime => startup_timeout_ns,
+    });
     let mut last = *hal.state();
     last.hal_flags |= ipc_types::hal_flags::SHUTDOWN | ipc_types::hal_flags::DAMPING;
     states.write(last);

@@ -1,11 +1,16 @@
 //! `keel candump-check`: reads `candump -L` logs of a run and checks the wire against the robot
 //! config: every hal tick carries exactly one command frame per joint, on that joint's bus and
-//! CAN id; every frame a motor received got exactly one reply; and no frame is a reserved
-//! all-ones pattern except the deliberate "enter/exit motor mode" frames before the first and
-//! after the last command.
+//! CAN id; every frame a motor received got exactly one reply; no frame is a reserved all-ones
+//! pattern except the deliberate "enter/exit motor mode" frames before the first and after the
+//! last command; and each command is plausibly meant for the motor it reached: its gains are the
+//! controller's gains for that joint (or the hal's damping, or the ankles' pure torque), and a
+//! PD target lies near that motor's measured position. Counting frames alone would not notice
+//! two joints of one bus swapped in the hal's id mapping.
 
 use anyhow::{Context, bail};
 use ipc_types::robot::RobotConfig;
+use keel_hal::frame::CanFrame;
+use keel_hal::mit::{self, MitCommand, MitRanges};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -89,9 +94,46 @@ fn is_all_ones_pattern(d: &[u8]) -> Option<u8> {
     (d.len() == 8 && d[..7].iter().all(|b| *b == 0xFF) && d[7] >= 0xFC).then_some(d[7])
 }
 
+/// What each joint's commands should look like.
+#[derive(Debug, Clone, Copy)]
+pub struct Expected {
+    /// The controller's stance PD gains for this joint (`None`: torque-controlled ankle).
+    pub gains: Option<(f64, f64)>,
+    /// The hal's damping gain, N·m·s/rad.
+    pub damping_kd: f64,
+}
+
+/// The expectations of the robot's own controller and hal configs.
+pub fn expectations(robot: &RobotConfig) -> anyhow::Result<Vec<Expected>> {
+    let params = keel_controller::balance::BalanceParams::from_robot(robot)?;
+    let hal = keel_hal::config::HalConfig::from_robot(robot)?;
+    Ok(robot
+        .joints
+        .iter()
+        .map(|j| Expected {
+            gains: params
+                .stance_gains
+                .of(j.kind)
+                .map(|g| (g.kp_nm_per_rad, g.kd_nm_s_per_rad)),
+            damping_kd: hal.damping_kd_nm_s_per_rad,
+        })
+        .collect())
+}
+
+/// A PD target this far from the motor's measured position means the frame reached the wrong
+/// motor (stance targets follow the measured posture within milliradians), rad.
+pub const TARGET_TOLERANCE_RAD: f64 = 0.2;
+
 /// Checks frames (in log order, all buses) against the robot config.
-pub fn check(robot: &RobotConfig, frames: &[Logged]) -> Findings {
+pub fn check(robot: &RobotConfig, expected: &[Expected], frames: &[Logged]) -> Findings {
     let n = robot.joints.len();
+    let ranges: Vec<MitRanges> = robot
+        .joints
+        .iter()
+        .map(|j| MitRanges::from(&j.motor))
+        .collect();
+    let mut measured: Vec<Option<f64>> = vec![None; n];
+    let mut misdirected = vec![false; n];
     let mut f = Findings {
         commands: vec![0; n],
         replies: vec![0; n],
@@ -137,6 +179,11 @@ pub fn check(robot: &RobotConfig, frames: &[Logged]) -> Findings {
                 Some(j) if pending[j] > 0 && (6..=8).contains(&fr.data.len()) => {
                     pending[j] -= 1;
                     f.replies[j] += 1;
+                    if let Some(fr) = frame_of(fr)
+                        && let Ok(r) = mit::decode_reply(&fr, host, &ranges[j])
+                    {
+                        measured[j] = Some(r.position_rad);
+                    }
                 }
                 Some(j) => f.problems.push(format!(
                     "reply from joint `{}` that answers no frame",
@@ -189,6 +236,16 @@ pub fn check(robot: &RobotConfig, frames: &[Logged]) -> Findings {
         }
         phase[j] = 1;
         f.commands[j] += 1;
+        if let Some(c) = frame_of(fr).and_then(|fr| mit::decode_command(&fr, id, &ranges[j]).ok())
+            && !misdirected[j]
+            && let Some(why) = implausible(&c, &expected[j], measured[j], &ranges[j])
+        {
+            misdirected[j] = true;
+            f.problems.push(format!(
+                "joint `{}` (bus `{}`, CAN id {id}) received {why}: frames are reaching the wrong motor",
+                robot.joints[j].name, robot.buses[b].name
+            ));
+        }
         let ids = tick.entry(b).or_default();
         if ids.contains(&id) {
             let name = &robot.buses[b].name;
@@ -229,6 +286,51 @@ pub fn check(robot: &RobotConfig, frames: &[Logged]) -> Findings {
     f
 }
 
+fn frame_of(l: &Logged) -> Option<CanFrame> {
+    CanFrame::new(u16::try_from(l.id).ok()?, &l.data)
+}
+
+/// Why a command does not fit the joint it reached, if it does not.
+fn implausible(
+    c: &MitCommand,
+    e: &Expected,
+    measured: Option<f64>,
+    r: &MitRanges,
+) -> Option<String> {
+    let kp_step = mit::step(r.kp_max, mit::FIELD_BITS) * 1.5;
+    let kd_step = mit::step(r.kd_max, mit::FIELD_BITS) * 1.5;
+    let near = |a: f64, b: f64, tol: f64| (a - b).abs() <= tol;
+    if c.kp_nm_per_rad <= kp_step {
+        let damping = near(c.kd_nm_s_per_rad, e.damping_kd, kd_step);
+        let torque_only = e.gains.is_none() && c.kd_nm_s_per_rad <= kd_step;
+        return (!damping && !torque_only).then(|| {
+            format!(
+                "kp {:.2}, kd {:.2}: neither the hal's damping nor this joint's control",
+                c.kp_nm_per_rad, c.kd_nm_s_per_rad
+            )
+        });
+    }
+    let Some((kp, kd)) = e.gains else {
+        return Some(format!(
+            "kp {:.1} although it is torque-controlled",
+            c.kp_nm_per_rad
+        ));
+    };
+    if !near(c.kp_nm_per_rad, kp, kp_step) || !near(c.kd_nm_s_per_rad, kd, kd_step) {
+        return Some(format!(
+            "kp {:.1}, kd {:.2} but its gains are {kp}, {kd}",
+            c.kp_nm_per_rad, c.kd_nm_s_per_rad
+        ));
+    }
+    match measured {
+        Some(q) if (c.position_rad - q).abs() > TARGET_TOLERANCE_RAD => Some(format!(
+            "a target of {:.3} rad while it measures {q:.3} rad",
+            c.position_rad
+        )),
+        _ => None,
+    }
+}
+
 /// Runs `keel candump-check`.
 pub fn run(args: &CandumpArgs) -> anyhow::Result<()> {
     let robot = RobotConfig::load(args.config.as_deref())?;
@@ -246,7 +348,7 @@ pub fn run(args: &CandumpArgs) -> anyhow::Result<()> {
             })?);
         }
     }
-    let f = check(&robot, &frames);
+    let f = check(&robot, &expectations(&robot)?, &frames);
     println!(
         "{} frames, {} complete ticks, {} commands and {} replies per joint, {} foreign frames",
         frames.len(),
@@ -267,15 +369,18 @@ pub fn run(args: &CandumpArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use keel_hal::mit::{self, MitCommand, MitRanges, Special};
+    use keel_hal::mit::Special;
 
     fn line(iface: &str, f: &keel_hal::frame::CanFrame) -> String {
         let hex: String = f.payload().iter().map(|b| format!("{b:02X}")).collect();
         format!("(0.0) {iface} {:03X}#{hex}", f.id)
     }
 
-    /// A log of `ticks` hal ticks as the reference robot's hal and drivers would write it.
+    /// A log of `ticks` hal ticks as the reference robot's hal and drivers would write it: the
+    /// controller's gains on PD-held joints (targets at the measured 0 rad), pure torque on the
+    /// ankles.
     fn log(robot: &RobotConfig, ticks: usize, swap_ids: bool) -> Vec<Logged> {
+        let exp = expectations(robot).unwrap();
         let mut lines = Vec::new();
         let iface = |j: &ipc_types::robot::Joint| robot.buses[j.bus].interface.clone();
         let reply = |j: &ipc_types::robot::Joint| {
@@ -299,20 +404,23 @@ mod tests {
         }
         for _ in 0..ticks {
             for (k, j) in robot.joints.iter().enumerate() {
-                // A broken id mapping: the first two joints swap buses.
+                // A broken id mapping: joints 0 and 1 (hip yaw and roll, one bus) swapped.
                 let target = if swap_ids && k < 2 {
-                    &robot.joints[1 - k + 3 * (k == 0) as usize]
+                    &robot.joints[1 - k]
                 } else {
                     j
                 };
-                let c = mit::encode_command(
-                    j.can_id,
-                    &MitCommand::default(),
-                    &MitRanges::from(&j.motor),
-                )
-                .unwrap();
+                let (kp, kd) = exp[k].gains.unwrap_or((0.0, 0.0));
+                let cmd = MitCommand {
+                    kp_nm_per_rad: kp,
+                    kd_nm_s_per_rad: kd,
+                    torque_nm: 1.0,
+                    ..Default::default()
+                };
+                let c =
+                    mit::encode_command(target.can_id, &cmd, &MitRanges::from(&j.motor)).unwrap();
                 lines.push(line(&iface(target), &c));
-                lines.push(line(&iface(j), &reply(j)));
+                lines.push(line(&iface(target), &reply(target)));
             }
         }
         for j in &robot.joints {
@@ -328,7 +436,7 @@ mod tests {
     #[test]
     fn a_clean_run_passes_with_one_command_and_reply_per_joint_per_tick() {
         let r = RobotConfig::reference();
-        let f = check(&r, &log(&r, 50, false));
+        let f = check(&r, &expectations(&r).unwrap(), &log(&r, 50, false));
         assert!(f.problems.is_empty(), "{:?}", f.problems);
         assert_eq!(f.ticks, 50);
         assert!(f.commands.iter().all(|c| *c == 50));
@@ -336,10 +444,30 @@ mod tests {
     }
 
     #[test]
-    fn a_broken_id_mapping_is_caught() {
+    fn two_joints_swapped_on_one_bus_are_caught() {
         let r = RobotConfig::reference();
-        let f = check(&r, &log(&r, 5, true));
-        assert!(!f.problems.is_empty());
+        let f = check(&r, &expectations(&r).unwrap(), &log(&r, 5, true));
+        assert!(
+            f.problems.iter().any(|p| p.contains("wrong motor")),
+            "{:?}",
+            f.problems
+        );
+    }
+
+    #[test]
+    fn a_pd_target_far_from_the_measured_position_is_caught() {
+        let r = RobotConfig::reference();
+        let exp = expectations(&r).unwrap();
+        let ranges = MitRanges::from(&r.joints[3].motor);
+        let (kp, kd) = exp[3].gains.unwrap();
+        let c = MitCommand {
+            position_rad: 0.6,
+            kp_nm_per_rad: kp,
+            kd_nm_s_per_rad: kd,
+            ..Default::default()
+        };
+        assert!(implausible(&c, &exp[3], Some(0.1), &ranges).is_some());
+        assert!(implausible(&c, &exp[3], Some(0.55), &ranges).is_none());
     }
 
     #[test]
@@ -348,7 +476,7 @@ mod tests {
         let mut frames = log(&r, 5, false);
         let last_reply = frames.iter().rposition(|f| f.id == 0).unwrap();
         frames.remove(last_reply);
-        let f = check(&r, &frames);
+        let f = check(&r, &expectations(&r).unwrap(), &frames);
         assert!(
             f.problems.iter().any(|p| p.contains("without a reply")),
             "{:?}",
@@ -360,7 +488,7 @@ mod tests {
             .position(|f| f.id == 2 && f.data[..7] != [0xFF; 7])
             .unwrap();
         frames.remove(a_command);
-        let f = check(&r, &frames);
+        let f = check(&r, &expectations(&r).unwrap(), &frames);
         assert!(!f.problems.is_empty());
     }
 
@@ -373,7 +501,7 @@ mod tests {
             .position(|f| f.id == 1 && f.data[..7] != [0xFF; 7])
             .unwrap();
         frames[k].data = vec![0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF];
-        let f = check(&r, &frames);
+        let f = check(&r, &expectations(&r).unwrap(), &frames);
         assert!(
             f.problems.iter().any(|p| p.contains("reserved")),
             "{:?}",

@@ -118,13 +118,22 @@ pub struct SimReport {
 struct Daemons {
     children: Vec<(&'static str, Child)>,
     run_dir: PathBuf,
+    stopped: bool,
 }
 
 impl Daemons {
     fn stop(&mut self) {
+        if std::mem::replace(&mut self.stopped, true) {
+            return; // never signal a reaped pid, which may belong to someone else by now
+        }
         // Reverse start order: controller first, then hal (which damps and leaves motor mode
         // while the plant still answers), then the plant.
-        for (_, c) in self.children.iter_mut().rev() {
+        let n = self.children.len();
+        for (k, (_, c)) in self.children.iter_mut().rev().enumerate() {
+            if k + 1 == n && n > 1 {
+                // The plant goes last, after a moment to answer the hal's final frames.
+                std::thread::sleep(Duration::from_millis(200));
+            }
             // SAFETY: plain kill(2) on our own child.
             unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGTERM) };
             let t0 = Instant::now();
@@ -387,6 +396,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let mut daemons = Daemons {
         children: Vec::new(),
         run_dir: run_dir.clone(),
+        stopped: false,
     };
     daemons.children.push((
         "keel-plant",

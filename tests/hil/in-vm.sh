@@ -1,0 +1,28 @@
+# Hardware-in-the-loop run, executed inside scripts/vcan-vm (real SocketCAN vcan0..3).
+# Writes under $KEEL_OUT: report.json (stand + 50 N push), can.log (candump -L of every bus
+# during that run), flood.json (a run while cangen floods vcan1 with random frames).
+set -u
+out=${KEEL_OUT:?}
+scratch=/tmp/hil
+mkdir -p "$scratch"
+# One candump for all buses keeps their relative order; a large socket buffer keeps it from
+# dropping frames while the simulation runs flat out.
+candump -L -r 8388608 any > "$scratch/can.log" &
+dump=$!
+sleep 0.3
+keel sim --lockstep --duration 10 --bus socketcan --json \
+    --scenario tests/scenarios/push_50n_px.toml --instance hil1 > "$scratch/report.json"
+status=$?
+sleep 0.3
+kill "$dump"
+wait "$dump" 2>/dev/null
+cp "$scratch/report.json" "$scratch/can.log" "$out/"
+[ "$status" -eq 0 ] || { echo "keel sim failed ($status)" >&2; exit "$status"; }
+
+cangen vcan1 -g 0.5 -I r -L r -D r &
+flood=$!
+keel sim --lockstep --duration 5 --bus socketcan --json --instance hil2 > "$out/flood.json"
+status=$?
+kill "$flood"
+wait "$flood" 2>/dev/null
+exit "$status"

@@ -1,0 +1,88 @@
+//! Hardware-in-the-loop over real SocketCAN: the full stack (plant, hal, controller) on
+//! vcan0..3 inside a VM with Debian's kernel (`scripts/vcan-vm`; these machines' kernels have
+//! no CAN). Checks the run's report like the shared-memory tests do, decodes `candump -L` of
+//! every bus with `keel candump-check`, and floods one bus with `cangen` to show that junk is
+//! counted and dropped without changing the controller's behaviour.
+
+use keel_tests::{bin, sim_lock, unique_instance};
+use std::path::Path;
+use std::process::Command;
+
+fn report(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{}: {e}: {text}", path.display()))
+}
+
+#[test]
+fn full_stack_over_real_socketcan_in_a_vm() {
+    let _lock = sim_lock();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let out = std::env::temp_dir().join(format!("keel-{}", unique_instance("hil")));
+    std::fs::create_dir_all(&out).unwrap();
+    let script = std::fs::read_to_string(root.join("tests/hil/in-vm.sh")).unwrap();
+    let status = Command::new(root.join("scripts/vcan-vm"))
+        .current_dir(root)
+        .args([
+            "--timeout",
+            "900",
+            "--out",
+            out.to_str().unwrap(),
+            "--",
+            "sh",
+            "-c",
+            &script,
+        ])
+        .status()
+        .expect("run scripts/vcan-vm");
+    assert!(
+        status.success(),
+        "the run inside the VM failed: {status} (outputs in {})",
+        out.display()
+    );
+
+    // Stand 10 s with a 50 N × 0.1 s push, on real SocketCAN: the same criteria as on shm.
+    let r = report(&out.join("report.json"));
+    assert_eq!(r["bus"], "socketcan", "{r}");
+    assert_eq!(r["fell"], false, "{r}");
+    assert_eq!(r["recovered"], true, "{r}");
+    assert!(r["recovery_time_s"].as_f64().unwrap() <= 2.0, "{r}");
+    assert!(r["overshoot_m"].as_f64().unwrap() < 0.05, "{r}");
+    assert!(
+        r["max_excursion_m"].as_f64().unwrap() > 0.002,
+        "the push did not arrive: {r}"
+    );
+    assert_eq!(r["watchdog_trips"], 0, "{r}");
+    assert_eq!(r["stale_replies"], 0, "{r}");
+
+    // The wire, decoded: one command per joint per tick on its bus and id, one reply each,
+    // no accidental all-ones frames.
+    let check = Command::new(bin("keel"))
+        .args(["candump-check", out.join("can.log").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let said = format!(
+        "{}{}",
+        String::from_utf8_lossy(&check.stdout),
+        String::from_utf8_lossy(&check.stderr)
+    );
+    assert!(check.status.success(), "candump-check: {said}");
+    let ticks: u64 = said
+        .split(" complete ticks")
+        .next()
+        .and_then(|s| s.split(", ").last())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(
+        ticks >= 10_000,
+        "only {ticks} complete ticks on the wire: {said}"
+    );
+
+    // A flood of random frames on vcan1: counted and dropped, no fall, no watchdog trip.
+    let f = report(&out.join("flood.json"));
+    assert_eq!(f["bus"], "socketcan", "{f}");
+    assert_eq!(f["fell"], false, "{f}");
+    assert_eq!(f["watchdog_trips"], 0, "{f}");
+    let junk = f["frames_unknown"].as_u64().unwrap() + f["frames_malformed"].as_u64().unwrap();
+    assert!(junk > 100, "the flood was not seen by the hal: {f}");
+    assert!(f["zmp_margin_min_m"].as_f64().unwrap() >= 0.02, "{f}");
+}

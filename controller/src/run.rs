@@ -87,7 +87,8 @@ impl Tick {
     }
 
     /// One tick on the newest joint state (if any arrived). Returns whether a command should be
-    /// published (not before the first complete state). allocates: no, blocks: no.
+    /// published: not before the first complete state, and not while in Fault (silence lets the
+    /// hal's watchdog damp the joints). allocates: no, blocks: no.
     pub fn step(&mut self, state: Option<&JointStateSample>) -> bool {
         let n = self.joint_count;
         let mut stale_joints = false;
@@ -129,8 +130,8 @@ impl Tick {
                     self.telemetry.mode = ControllerMode::Balancing as u32;
                 }
                 Err(_) => {
-                    // The state makes no sense to the model (non-finite, out of reach): hold
-                    // the last command and report the fault; the hal limits what goes out.
+                    // The state makes no sense to the model (non-finite, out of reach, fallen):
+                    // stop commanding, so the hal's watchdog damps every joint, and report it.
                     self.telemetry.mode = ControllerMode::Fault as u32;
                 }
             }
@@ -146,7 +147,7 @@ impl Tick {
             self.telemetry.mode = ControllerMode::Starting as u32;
         }
         self.command.state_seq = self.last_state_seq;
-        self.started
+        self.started && ControllerMode::from_u32(self.telemetry.mode) != ControllerMode::Fault
     }
 
     /// Sequence number of the last joint-state sample taken.
@@ -324,6 +325,23 @@ mod tests {
         // A new sample resumes balancing.
         t.step(Some(&standing(&r, 2)));
         assert_eq!(mode(&mut t), ControllerMode::Balancing);
+    }
+
+    #[test]
+    fn a_state_the_model_rejects_stops_commanding() {
+        let (r, mut t) = tick();
+        assert!(t.step(Some(&standing(&r, 1))));
+        let mut s = standing(&r, 2);
+        s.joints[0].velocity_rad_s = f64::NAN;
+        assert!(
+            !t.step(Some(&s)),
+            "a fault must leave the joints to the hal's watchdog"
+        );
+        assert_eq!(mode(&mut t), ControllerMode::Fault);
+        assert!(
+            t.step(Some(&standing(&r, 3))),
+            "a sane state resumes balancing"
+        );
     }
 
     #[test]

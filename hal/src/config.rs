@@ -11,8 +11,8 @@ pub struct HalConfig {
     /// Cycle rate, Hz (default 1000).
     pub rate_hz: f64,
     /// Replies are collected until this fraction of the period after the cycle starts
-    /// (default 0.7; three 8-byte commands and replies need about 0.81 ms of wire at 1 Mbit/s
-    /// worst case, but they overlap with the other buses and are sent back to back).
+    /// (default 0.9: three 8-byte commands and replies need up to 0.81 ms of wire per bus at
+    /// 1 Mbit/s with worst-case bit stuffing, reference §3).
     pub reply_deadline_fraction: f64,
     /// Cycles without a fresh command before every joint is commanded to damping (default 3).
     pub watchdog_ticks: u32,
@@ -33,7 +33,7 @@ impl Default for HalConfig {
     fn default() -> Self {
         Self {
             rate_hz: 1000.0,
-            reply_deadline_fraction: 0.7,
+            reply_deadline_fraction: 0.9,
             watchdog_ticks: 3,
             damping_kd_nm_s_per_rad: 2.0,
             startup_reply_timeout_ms: 50.0,
@@ -100,14 +100,11 @@ impl HalConfig {
         if c.damping_kd_nm_s_per_rad.is_nan() || c.damping_kd_nm_s_per_rad <= 0.0 {
             return Err(err("damping_kd_nm_s_per_rad", "must be > 0".into()));
         }
-        if c.startup_reply_timeout_ms.is_nan()
-            || c.startup_reply_timeout_ms <= 0.0
-            || c.startup_attempts == 0
-        {
-            return Err(err(
-                "startup_reply_timeout_ms",
-                "timeout and attempts must be > 0".into(),
-            ));
+        if c.startup_reply_timeout_ms.is_nan() || c.startup_reply_timeout_ms <= 0.0 {
+            return Err(err("startup_reply_timeout_ms", "must be > 0".into()));
+        }
+        if c.startup_attempts == 0 {
+            return Err(err("startup_attempts", "must be ≥ 1".into()));
         }
         if c.lockstep_timeout_ms.is_nan() || c.lockstep_timeout_ms <= 0.0 {
             return Err(err("lockstep_timeout_ms", "must be > 0".into()));

@@ -73,6 +73,10 @@ pub struct Hal<B: CanBus> {
     damping: bool,
     replied: [bool; MAX_JOINTS],
     ever_replied: [bool; MAX_JOINTS],
+    /// Consecutive cycles each joint has not answered.
+    silent_cycles: [u32; MAX_JOINTS],
+    /// A joint is lost: every joint is damped until all answer again.
+    joint_lost: bool,
     counters: HalCounters,
     seq: u64,
 }
@@ -128,6 +132,8 @@ impl<B: CanBus> Hal<B> {
             damping: true,
             replied: [false; MAX_JOINTS],
             ever_replied: [false; MAX_JOINTS],
+            silent_cycles: [0; MAX_JOINTS],
+            joint_lost: false,
             counters: HalCounters::default(),
             seq: 0,
         })
@@ -216,12 +222,15 @@ impl<B: CanBus> Hal<B> {
             }
         }
         let mut flags = 0;
-        let command_seq = match (&self.last_command, self.damping) {
+        // Safety rule: with a joint lost (e.g. its bus down) the robot cannot be controlled, so
+        // every other joint is damped too, until all answer again.
+        let damp = self.damping || self.joint_lost;
+        let command_seq = match (&self.last_command, damp) {
             (Some(c), false) => c.header.seq,
             _ => 0,
         };
         for i in 0..n {
-            let js = if self.damping {
+            let js = if damp {
                 safety::damping(self.damping_kd, self.state.joints[i].position_rad)
             } else {
                 // Not damping implies a command was received.
@@ -243,16 +252,29 @@ impl<B: CanBus> Hal<B> {
             };
             self.send_command(i, &js);
         }
-        if self.damping {
+        if damp {
             flags |= hal_flags::DAMPING;
+        }
+        if self.joint_lost {
+            flags |= hal_flags::JOINT_LOST;
         }
         self.replied = [false; MAX_JOINTS];
         self.collect_replies(reply_deadline_ns);
         for i in 0..n {
-            if !self.replied[i] {
+            if self.replied[i] {
+                self.silent_cycles[i] = 0;
+            } else {
                 self.counters.stale_replies += 1;
+                self.silent_cycles[i] = self.silent_cycles[i].saturating_add(1);
             }
         }
+        let lost = self.silent_cycles[..n]
+            .iter()
+            .any(|c| *c >= self.watchdog_ticks);
+        if lost && !self.joint_lost {
+            self.counters.joint_loss_trips += 1;
+        }
+        self.joint_lost = lost;
         self.counters.cycles += 1;
         self.finish_state(command_seq, flags);
         &self.state
@@ -661,6 +683,48 @@ mod tests {
                 .count(),
             11
         );
+    }
+
+    #[test]
+    fn a_silent_joint_damps_every_joint_until_all_answer_again() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r).unwrap();
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let (bus, id) = (r.joints[knee].bus, r.joints[knee].can_id);
+        h.buses_mut().bus_mut(bus).silent.push(id);
+        for seq in 1..=3 {
+            let s = *h.cycle(Some(&command(&r, seq, 10.0)), soon());
+            assert_eq!(
+                s.hal_flags & hal_flags::JOINT_LOST,
+                0,
+                "cycle {seq}: not lost yet"
+            );
+            assert!(decode_last(&mut h, &r, 0).kp_nm_per_rad > 9.0);
+        }
+        // Silent for watchdog_ticks cycles: the next cycle damps every joint.
+        let s = *h.cycle(Some(&command(&r, 4, 10.0)), soon());
+        assert_ne!(s.hal_flags & hal_flags::JOINT_LOST, 0);
+        assert_ne!(s.hal_flags & hal_flags::DAMPING, 0);
+        assert_eq!(s.counters.joint_loss_trips, 1);
+        for j in 0..r.joints.len() {
+            assert_eq!(
+                decode_last(&mut h, &r, j).kp_nm_per_rad,
+                0.0,
+                "joint {j} damped"
+            );
+        }
+        assert_eq!(s.joints[knee].status(), JointStatus::Stale);
+        // The joint answers again: commands resume on the cycle after.
+        h.buses_mut().bus_mut(bus).silent.clear();
+        h.cycle(Some(&command(&r, 5, 10.0)), soon());
+        let s = *h.cycle(Some(&command(&r, 6, 10.0)), soon());
+        assert_eq!(
+            s.hal_flags & (hal_flags::JOINT_LOST | hal_flags::DAMPING),
+            0
+        );
+        assert!(decode_last(&mut h, &r, 0).kp_nm_per_rad > 9.0);
+        assert_eq!(s.counters.joint_loss_trips, 1);
     }
 
     #[test]

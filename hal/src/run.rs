@@ -92,16 +92,14 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     };
 
     let mut last_cycle = ipc_types::monotonic_ns();
-    // The first wait allows a late controller; afterwards a command is due once per period.
-    let mut first = true;
-    // Once a command is late, cycles follow the period exactly (no more grace).
-    let mut missing = false;
+    // Until the first command, and once a command is late, cycles follow the period exactly,
+    // damping every joint: the drivers must hear from us well within their ~25 ms timeout.
+    let mut missing = true;
     while !process::terminate_requested() {
         let wait_deadline = match opts.clock {
             Clock::Lockstep => ipc_types::monotonic_ns() + lockstep_timeout,
             // A quarter period of grace keeps a slightly late command from causing a
             // double cycle; the watchdog still trips after `watchdog_ticks` missed periods.
-            Clock::RealTime if first => last_cycle + 100 * period,
             Clock::RealTime if missing => last_cycle + period,
             Clock::RealTime => last_cycle + period + period / 4,
         };
@@ -112,9 +110,6 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
         {
             svc::wait_until(&command_event, wait_deadline);
             fresh = newest();
-        }
-        if fresh.is_some() {
-            first = false;
         }
         missing = fresh.is_none();
         let start = ipc_types::monotonic_ns();

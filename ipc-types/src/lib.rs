@@ -154,6 +154,8 @@ pub struct HalCounters {
     pub cycles: u64,
     /// Send attempts the bus refused (buffer full, interface down).
     pub send_errors: u64,
+    /// Times a joint stayed silent long enough that the hal damped every joint.
+    pub joint_loss_trips: u64,
 }
 
 /// Bit flags in [`JointStateSample::hal_flags`].
@@ -164,6 +166,9 @@ pub mod hal_flags {
     pub const LIMITED: u32 = 2;
     /// The hal is shutting down.
     pub const SHUTDOWN: u32 = 4;
+    /// A joint has been silent for the watchdog's tick count: every joint is damped until all
+    /// answer again.
+    pub const JOINT_LOST: u32 = 8;
 }
 
 /// Joint states for the whole robot, published by the hal once per cycle.
@@ -349,10 +354,10 @@ mod tests {
         );
         assert_eq!(align_of::<JointCommandSample>(), 8);
         assert_eq!((size_of::<JointState>(), align_of::<JointState>()), (32, 8));
-        assert_eq!(size_of::<HalCounters>(), 64);
+        assert_eq!(size_of::<HalCounters>(), 72);
         assert_eq!(
             size_of::<JointStateSample>(),
-            16 + 8 + 8 + 64 + 32 * MAX_JOINTS
+            16 + 8 + 8 + 72 + 32 * MAX_JOINTS
         );
         assert_eq!(align_of::<JointStateSample>(), 8);
         assert_eq!(

@@ -627,12 +627,17 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
         }
         positive(origin, &f("torque_cap_nm"), j.torque_cap_nm)?;
         positive(origin, &f("rotor_inertia_kg_m2"), j.rotor_inertia_kg_m2)?;
-        if !(j.viscous_friction_nm_s >= 0.0 && j.coulomb_friction_nm >= 0.0) {
-            return Err(ConfigError::new(
-                origin,
-                f("viscous_friction_nm_s"),
-                "friction must be ≥ 0",
-            ));
+        for (name, v) in [
+            ("viscous_friction_nm_s", j.viscous_friction_nm_s),
+            ("coulomb_friction_nm", j.coulomb_friction_nm),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ConfigError::new(
+                    origin,
+                    f(name),
+                    format!("must be ≥ 0, got {v}"),
+                ));
+            }
         }
         let slot = &mut leg_joints[j.leg as usize][j.kind as usize];
         if *slot != usize::MAX {

@@ -53,6 +53,11 @@ pub enum PlantError {
     Io(#[from] std::io::Error),
 }
 
+/// Lockstep: wall time after the first frame of a command set beyond which a partial set is
+/// simulated anyway (a bus is down). The hal sends a whole set back to back, so a healthy set
+/// completes far sooner, even under emulation.
+const PARTIAL_SET_TIMEOUT_NS: u64 = 100_000_000;
+
 #[derive(Clone, Copy)]
 struct Driver {
     can_id: u16,
@@ -116,6 +121,8 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
     let mut last_cmd = [JointCommandJs::default(); MAX_JOINTS];
     let mut sim = SimClock::default();
     let mut next_step = ipc_types::monotonic_ns() + period_ns;
+    // Lockstep: when the first command frame of the current set arrived.
+    let mut set_started: Option<u64> = None;
     let frozen = |t: f64| opts.duration_s.is_some_and(|d| t >= d - 1e-9);
     publish_truth(&truth_pub, &model, &mut sim);
 
@@ -135,13 +142,27 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
             }
             continue;
         }
-        let deadline = match opts.clock {
-            Clock::RealTime => next_step,
-            Clock::Lockstep => ipc_types::monotonic_ns() + 100_000_000,
+        let deadline = match (opts.clock, set_started) {
+            (Clock::RealTime, _) => next_step,
+            (Clock::Lockstep, Some(t)) => t + PARTIAL_SET_TIMEOUT_NS,
+            (Clock::Lockstep, None) => ipc_types::monotonic_ns() + 100_000_000,
         };
         let (bus, frame) = match buses.recv_until(deadline) {
             Ok(Some(x)) => x,
-            Ok(None) => continue,
+            Ok(None) => {
+                // Lockstep with part of a command set and no more coming (a bus is down):
+                // advance anyway, with the silent joints' drivers keeping their last command
+                // (until their own timeout makes them limp), so simulated time goes on.
+                if opts.clock == Clock::Lockstep && set_started.is_some() {
+                    if !frozen(sim.time_s) {
+                        sim.step(&mut model, period_s, opts.scenario.as_ref(), &last_cmd[..n]);
+                    }
+                    got = [false; MAX_JOINTS];
+                    set_started = None;
+                    publish_truth(&truth_pub, &model, &mut sim);
+                }
+                continue;
+            }
             Err(_) => {
                 std::thread::yield_now();
                 continue;
@@ -198,6 +219,7 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
                 last_cmd[j] = js;
             }
             got[j] = true;
+            set_started.get_or_insert_with(ipc_types::monotonic_ns);
             if let Some(w) = log.as_mut() {
                 let _ = writeln!(
                     w,
@@ -232,6 +254,7 @@ pub fn run(robot: &RobotConfig, opts: &PlantOptions) -> Result<(), PlantError> {
                 sim.step(&mut model, period_s, opts.scenario.as_ref(), &last_cmd[..n]);
             }
             got = [false; MAX_JOINTS];
+            set_started = None;
             publish_truth(&truth_pub, &model, &mut sim);
         }
     }

@@ -1,6 +1,7 @@
 # Hardware-in-the-loop run, executed inside scripts/vcan-vm (real SocketCAN vcan0..3).
 # Writes under $KEEL_OUT: report.json (stand + 50 N push), can.log (candump -L of every bus
-# during that run), flood.json (a run while cangen floods vcan1 with random frames).
+# during that run), flood.json (a run while cangen floods vcan1 with random frames),
+# busdown.json (a run during which vcan1 goes down for a while and comes back).
 set -u
 out=${KEEL_OUT:?}
 scratch=/tmp/hil
@@ -25,4 +26,13 @@ keel sim --lockstep --duration 5 --bus socketcan --json --instance hil2 > "$out/
 status=$?
 kill "$flood"
 wait "$flood" 2>/dev/null
-exit "$status"
+[ "$status" -eq 0 ] || { echo "keel sim (flood) failed ($status)" >&2; exit "$status"; }
+
+keel sim --lockstep --duration 8 --bus socketcan --json --instance hil3 > "$out/busdown.json" &
+sim=$!
+sleep 5
+ip link set vcan1 down
+sleep 4
+ip link set vcan1 up
+wait "$sim"
+exit $?

@@ -2,7 +2,8 @@
 //! vcan0..3 inside a VM with Debian's kernel (`scripts/vcan-vm`; these machines' kernels have
 //! no CAN). Checks the run's report like the shared-memory tests do, decodes `candump -L` of
 //! every bus with `keel candump-check`, and floods one bus with `cangen` to show that junk is
-//! counted and dropped without changing the controller's behaviour.
+//! counted and dropped without changing the controller's behaviour; then takes vcan1 down for a
+//! while: its joints go stale and the hal damps every joint, and all recovers when it comes back.
 
 use keel_tests::{bin, sim_lock, unique_instance};
 use std::path::Path;
@@ -85,4 +86,30 @@ fn full_stack_over_real_socketcan_in_a_vm() {
     let junk = f["frames_unknown"].as_u64().unwrap() + f["frames_malformed"].as_u64().unwrap();
     assert!(junk > 100, "the flood was not seen by the hal: {f}");
     assert!(f["zmp_margin_min_m"].as_f64().unwrap() >= 0.02, "{f}");
+
+    // vcan1 down for a while, then up again.
+    let d = report(&out.join("busdown.json"));
+    assert_eq!(d["bus"], "socketcan", "{d}");
+    assert!(
+        d["stale_replies"].as_u64().unwrap() >= 3 * 3,
+        "vcan1's joints never went stale: {d}"
+    );
+    assert!(
+        d["joint_loss_trips"].as_u64().unwrap() >= 1,
+        "the hal did not damp on joint loss: {d}"
+    );
+    assert!(
+        d["send_errors"].as_u64().unwrap() >= 1,
+        "sends on the downed bus were not refused: {d}"
+    );
+    assert!(
+        d["stale_ticks"].as_u64().unwrap() >= 1,
+        "the controller did not hold on stale joints: {d}"
+    );
+    // Recovered: the run reached its end with every joint answering and the robot standing.
+    assert_eq!(d["fell"], false, "{d}");
+    assert!(
+        (d["sim_time_s"].as_f64().unwrap() - 8.0).abs() < 0.01,
+        "{d}"
+    );
 }

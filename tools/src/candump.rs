@@ -90,8 +90,10 @@ pub struct Findings {
     pub problems: Vec<String>,
 }
 
+/// The last byte of a reserved all-ones frame (`FF…FF Fx`), if `d` is one.
 fn is_all_ones_pattern(d: &[u8]) -> Option<u8> {
-    (d.len() == 8 && d[..7].iter().all(|b| *b == 0xFF) && d[7] >= 0xFC).then_some(d[7])
+    let bytes: &[u8; 8] = d.try_into().ok()?;
+    mit::is_reserved_pattern(bytes).then_some(bytes[7])
 }
 
 /// What each joint's commands should look like.

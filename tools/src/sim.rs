@@ -105,6 +105,10 @@ pub struct SimReport {
     pub stale_replies: u64,
     /// Watchdog trips.
     pub watchdog_trips: u64,
+    /// Times a silent joint made the hal damp every joint.
+    pub joint_loss_trips: u64,
+    /// Send attempts the buses refused (e.g. an interface down).
+    pub send_errors: u64,
     /// Bus back-end: "shm" or "socketcan".
     pub bus: &'static str,
     /// Telemetry samples the monitor saw (of `ticks`).
@@ -462,6 +466,14 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         if sim_t >= duration - 1e-9 {
             break;
         }
+        // A fall decides the run; the controller then goes quiet (Fault) and the hal damps,
+        // which in lockstep advances only at the hal's timeout. Half a second more is enough.
+        if let Some(t) = last_truth
+            && t.fell != 0
+            && sim_t >= t.fell_at_s + 0.5
+        {
+            break;
+        }
         if ipc_types::process::terminate_requested() {
             eprintln!();
             eprintln!("interrupted: stopping the robot");
@@ -543,6 +555,8 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         frames_unknown: counters.frames_unknown,
         stale_replies: counters.stale_replies,
         watchdog_trips: counters.watchdog_trips,
+        joint_loss_trips: counters.joint_loss_trips,
+        send_errors: counters.send_errors,
         bus: bus_name,
         telemetry_samples: n_tel,
         truth_samples: n_truth,

@@ -4,6 +4,7 @@
 //! every bus with `keel candump-check`, and floods one bus with `cangen` to show that junk is
 //! counted and dropped without changing the controller's behaviour; then takes vcan1 down for a
 //! while: its joints go stale and the hal damps every joint, and all recovers when it comes back.
+//! Also runs the hal's bus conformance suite for the SocketCAN back-end on real vcan0.
 
 use keel_tests::{bin, sim_lock, unique_instance};
 use std::path::Path;
@@ -112,4 +113,60 @@ fn full_stack_over_real_socketcan_in_a_vm() {
         (d["sim_time_s"].as_f64().unwrap() - 8.0).abs() < 0.01,
         "{d}"
     );
+}
+
+/// The newest unit-test executable of the hal that contains the SocketCAN conformance test.
+fn hal_unit_tests() -> Option<std::path::PathBuf> {
+    let deps = keel_tests::bin_dir().join("deps");
+    let mut found: Vec<(std::time::SystemTime, std::path::PathBuf)> = std::fs::read_dir(&deps)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            name.starts_with("keel_hal-") && p.extension().is_none()
+        })
+        .filter(|p| {
+            Command::new(p)
+                .args(["--list", "socketcan_bus_passes_the_conformance_suite"])
+                .output()
+                .map(|o| String::from_utf8_lossy(&o.stdout).contains("socketcan_bus_passes"))
+                .unwrap_or(false)
+        })
+        .filter_map(|p| Some((std::fs::metadata(&p).ok()?.modified().ok()?, p)))
+        .collect();
+    found.sort();
+    found.pop().map(|(_, p)| p)
+}
+
+#[test]
+fn socketcan_back_end_passes_the_bus_conformance_suite_on_real_vcan() {
+    let _lock = sim_lock();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let tests =
+        hal_unit_tests(root).expect("the hal's unit-test executable (scripts/test builds it)");
+    let out = Command::new(root.join("scripts/vcan-vm"))
+        .current_dir(root)
+        .args(["--timeout", "600", "--"])
+        .arg(&tests)
+        .args([
+            "socketcan_bus_passes_the_conformance_suite",
+            "--nocapture",
+            "--test-threads",
+            "1",
+        ])
+        .output()
+        .expect("run scripts/vcan-vm");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        stdout,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        !stdout.contains("skipped SocketCAN"),
+        "it skipped inside the VM: {stdout}"
+    );
+    assert!(stdout.contains("1 passed"), "{stdout}");
 }

@@ -143,8 +143,7 @@ fn hal_unit_tests() -> Option<std::path::PathBuf> {
 fn socketcan_back_end_passes_the_bus_conformance_suite_on_real_vcan() {
     let _lock = sim_lock();
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let tests =
-        hal_unit_tests(root).expect("the hal's unit-test executable (scripts/test builds it)");
+    let tests = hal_unit_tests().expect("the hal's unit-test executable (scripts/test builds it)");
     let out = Command::new(root.join("scripts/vcan-vm"))
         .current_dir(root)
         .args(["--timeout", "600", "--"])

@@ -86,7 +86,8 @@ fn full_stack_over_real_socketcan_in_a_vm() {
     assert_eq!(f["watchdog_trips"], 0, "{f}");
     let junk = f["frames_unknown"].as_u64().unwrap() + f["frames_malformed"].as_u64().unwrap();
     assert!(junk > 100, "the flood was not seen by the hal: {f}");
-    assert!(f["zmp_margin_min_m"].as_f64().unwrap() >= 0.02, "{f}");
+    // (No margin criterion here: a random frame that happens to carry a motor's id is a real
+    // command to that driver for up to one period, and can nudge the CoP, as on a real bus.)
 
     // vcan1 down for a while, then up again.
     let d = report(&out.join("busdown.json"));

@@ -557,12 +557,13 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
             .ok_or_else(|| {
                 ConfigError::new(origin, f("bus"), format!("no [[bus]] is named `{}`", j.bus))
             })?;
-        if j.can_id == 0 || j.can_id > 0x7FF || j.can_id == spec.bus[bus].host_id {
+        // MIT-mode replies name their motor in one byte, so motor ids stop at 0xFF.
+        if j.can_id == 0 || j.can_id > 0xFF || j.can_id == spec.bus[bus].host_id {
             return Err(ConfigError::new(
                 origin,
                 f("can_id"),
                 format!(
-                    "must be an 11-bit id in 1..=0x7FF other than the bus host id, got {}",
+                    "must be a motor id in 1..=255 (the MIT reply carries it in one byte) other than the bus host id, got {}",
                     j.can_id
                 ),
             ));
@@ -746,6 +747,13 @@ mod tests {
     fn duplicate_can_id_on_a_bus_is_rejected_with_its_joint() {
         let e = with("can_id = 2", "can_id = 1").unwrap_err();
         assert_eq!(e.field, "joint[1].can_id", "{e}");
+    }
+
+    #[test]
+    fn motor_ids_beyond_the_reply_byte_are_rejected_by_field() {
+        let e = with("can_id = 2", "can_id = 300").unwrap_err();
+        assert_eq!(e.field, "joint[1].can_id", "{e}");
+        assert!(e.message.contains("1..=255"), "{e}");
     }
 
     #[test]

@@ -32,6 +32,23 @@ impl CanFrame {
         })
     }
 
+    /// Any frame from its parts (extended ids, remote frames); `data` beyond 8 bytes is cut and
+    /// a remote frame carries no data, only its length.
+    pub fn from_parts(id: u32, data: &[u8], extended: bool, rtr: bool) -> Self {
+        let n = data.len().min(8);
+        let mut d = [0u8; 8];
+        if !rtr {
+            d[..n].copy_from_slice(&data[..n]);
+        }
+        Self {
+            id,
+            len: n as u8,
+            data: d,
+            extended,
+            rtr,
+        }
+    }
+
     /// The valid data bytes.
     pub fn payload(&self) -> &[u8] {
         &self.data[..usize::from(self.len.min(8))]

@@ -56,20 +56,6 @@ impl Drop for Watchdog {
     }
 }
 
-fn frame(id: u32, data: &[u8], extended: bool, rtr: bool) -> CanFrame {
-    let mut d = [0u8; 8];
-    if !rtr {
-        d[..data.len()].copy_from_slice(data);
-    }
-    CanFrame {
-        id,
-        len: data.len() as u8,
-        data: d,
-        extended,
-        rtr,
-    }
-}
-
 fn send<B: CanBus>(bus: &mut B, f: &CanFrame) {
     bus.send(f)
         .unwrap_or_else(|e| panic!("{}: send of {f:?} failed: {e}", bus.interface()));
@@ -113,11 +99,11 @@ where
     let open = new_bus();
     let (mut a, mut b) = (open(), open());
     let frames = [
-        frame(0x123, &[1, 2, 3, 4, 5, 6, 7, 0xFF], false, false),
-        frame(0x1ABC_DEF0, &[9, 8, 7, 6, 5], true, false),
-        frame(0x005, &[0x55], true, false),
-        frame(0x7FF, &[0; 4], false, true),
-        frame(0x1FFF_FFFF, &[0; 8], true, true),
+        CanFrame::from_parts(0x123, &[1, 2, 3, 4, 5, 6, 7, 0xFF], false, false),
+        CanFrame::from_parts(0x1ABC_DEF0, &[9, 8, 7, 6, 5], true, false),
+        CanFrame::from_parts(0x005, &[0x55], true, false),
+        CanFrame::from_parts(0x7FF, &[0; 4], false, true),
+        CanFrame::from_parts(0x1FFF_FFFF, &[0; 8], true, true),
     ];
     for f in &frames {
         send(&mut a, f);
@@ -138,13 +124,16 @@ where
     let (mut a, mut b) = (open(), open());
     const N: u32 = 64;
     for i in 0..N {
-        send(&mut a, &frame(0x100 + i, &i.to_le_bytes(), false, false));
+        send(
+            &mut a,
+            &CanFrame::from_parts(0x100 + i, &i.to_le_bytes(), false, false),
+        );
     }
     for i in 0..N {
         let f = recv_one(&mut b, "the next frame in send order");
         assert_eq!(
             f,
-            frame(0x100 + i, &i.to_le_bytes(), false, false),
+            CanFrame::from_parts(0x100 + i, &i.to_le_bytes(), false, false),
             "frame {i}"
         );
     }
@@ -161,8 +150,8 @@ where
     let _w = Watchdog::arm("endpoint_never_receives_its_own_frames");
     let open = new_bus();
     let (mut a, mut b) = (open(), open());
-    let own = frame(0x10, &[1], false, false);
-    let other = frame(0x20, &[2], false, false);
+    let own = CanFrame::from_parts(0x10, &[1], false, false);
+    let other = CanFrame::from_parts(0x20, &[2], false, false);
     send(&mut a, &own);
     // B has it, so it has been delivered to every endpoint it will ever reach.
     assert_eq!(recv_one(&mut b, "A's frame"), own);
@@ -199,7 +188,7 @@ where
     let (mut a, mut b) = (open(), open());
     let bytes = [0x11, 0x22, 0x33, 0x44, 0x55, 0x66, 0x77, 0x88];
     for n in 0..=8usize {
-        let f = frame(0x200 + n as u32, &bytes[..n], false, false);
+        let f = CanFrame::from_parts(0x200 + n as u32, &bytes[..n], false, false);
         send(&mut a, &f);
         let got = recv_one(&mut b, "a frame of every length");
         assert_eq!(got, f, "{n} bytes");
@@ -245,7 +234,7 @@ where
     let _w = Watchdog::arm("recv_until_wakes_for_a_frame_from_another_thread");
     let open = new_bus();
     let mut set = BusSet::new(vec![open()]);
-    let f = frame(0x321, &[4, 3, 2, 1], false, false);
+    let f = CanFrame::from_parts(0x321, &[4, 3, 2, 1], false, false);
     let (ready_tx, ready_rx) = mpsc::channel::<()>();
     let (done_tx, done_rx) = mpsc::channel::<()>();
     let sender = std::thread::spawn(move || {
@@ -280,8 +269,8 @@ where
     let _w = Watchdog::arm("third_endpoint_sees_frames_from_both_others");
     let open = new_bus();
     let (mut a, mut b, mut c) = (open(), open(), open());
-    let fa = frame(0x0A, &[0xA], false, false);
-    let fb = frame(0x0B, &[0xB], false, false);
+    let fa = CanFrame::from_parts(0x0A, &[0xA], false, false);
+    let fb = CanFrame::from_parts(0x0B, &[0xB], false, false);
     send(&mut a, &fa);
     send(&mut b, &fb);
     let mut seen = [

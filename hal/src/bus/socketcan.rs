@@ -182,30 +182,16 @@ impl CanBus for SocketCanBus {
 mod tests {
     use super::*;
 
-    fn frame(id: u32, data: &[u8], extended: bool, rtr: bool) -> CanFrame {
-        let mut d = [0u8; 8];
-        if !rtr {
-            d[..data.len()].copy_from_slice(data);
-        }
-        CanFrame {
-            id,
-            len: data.len() as u8,
-            data: d,
-            extended,
-            rtr,
-        }
-    }
-
     #[test]
     fn frames_convert_to_socketcan_and_back_unchanged() {
         let cases = [
-            frame(0x123, &[1, 2, 3, 4, 5, 6, 7, 8], false, false),
-            frame(0x7FF, &[], false, false),
-            frame(0x1ABC_DEF0, &[9, 8, 7], true, false),
+            CanFrame::from_parts(0x123, &[1, 2, 3, 4, 5, 6, 7, 8], false, false),
+            CanFrame::from_parts(0x7FF, &[], false, false),
+            CanFrame::from_parts(0x1ABC_DEF0, &[9, 8, 7], true, false),
             // Extended id below 0x800: must stay extended, not turn into a standard one.
-            frame(0x5, &[1], true, false),
-            frame(0x42, &[0; 4], false, true),
-            frame(0x1000_0000, &[0; 8], true, true),
+            CanFrame::from_parts(0x5, &[1], true, false),
+            CanFrame::from_parts(0x42, &[0; 4], false, true),
+            CanFrame::from_parts(0x1000_0000, &[0; 8], true, true),
         ];
         for f in cases {
             let s = to_socketcan(&f).unwrap();
@@ -213,16 +199,16 @@ mod tests {
         }
         for n in 0..=8 {
             let data: Vec<u8> = (0..n).map(|i| 0xA0 + i).collect();
-            let f = frame(0x10, &data, false, false);
+            let f = CanFrame::from_parts(0x10, &data, false, false);
             assert_eq!(from_socketcan(&to_socketcan(&f).unwrap()), Some(f));
         }
     }
 
     #[test]
     fn impossible_ids_and_lengths_are_not_converted() {
-        assert!(to_socketcan(&frame(0x800, &[], false, false)).is_none());
-        assert!(to_socketcan(&frame(0x2000_0000, &[], true, false)).is_none());
-        let mut long = frame(1, &[0; 8], false, false);
+        assert!(to_socketcan(&CanFrame::from_parts(0x800, &[], false, false)).is_none());
+        assert!(to_socketcan(&CanFrame::from_parts(0x2000_0000, &[], true, false)).is_none());
+        let mut long = CanFrame::from_parts(1, &[0; 8], false, false);
         long.len = 9;
         assert!(to_socketcan(&long).is_none());
     }

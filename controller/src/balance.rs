@@ -1,26 +1,54 @@
-//! The double-support balance controller: LQR on the ZMP-input LIPM, realised through the ankle
-//! torques, with the rest of each leg held by PD at the posture of the rest CoM.
+//! The balance controller: LIPM balance on both feet, capture-point stepping and a scripted foot
+//! lift on one, realised through ankle torques and leg PD, everything in one tick.
 //!
-//! Per tick: the stance estimate gives the CoM `c` relative to the support frame (midpoint of the
-//! ankles) and the velocity filter `ċ`; per axis the desired ZMP is `p_des = p_rest − K·[c −
-//! c_rest, ċ]` with `K` the discrete LQR gain of the exact ZOH LIPM at the nominal rate. The
-//! normal loads follow from the CoM by the load split `t` (`N_L = t·m·g`, `N_R = (1 − t)·m·g`),
-//! which fixes the load-split point `m = t·a_L + (1 − t)·a_R`; both feet get the same CoP offset
-//! `Δ = p_des − m`, clamped so that each foot's CoP stays inside its sole shrunk by the safety
+//! **Frames.** Leg odometry keeps the ankles of the feet in contact fixed in a *world* frame whose
+//! axes are the pelvis heading (the LIPM pelvis neither yaws nor tilts; hip yaw is held at zero)
+//! and whose origin is the midpoint of the ankles at the first tick. The CoM is the mean over the
+//! feet in contact of `ankle_world − ankle_from_pelvis` (FK, levelled by the sole normals); a
+//! foot that lands is placed at `CoM + ankle_from_pelvis`, so the estimate stays continuous.
+//!
+//! **Balance (double support).** Per axis the desired ZMP is `p = p_ref − K·[c − c_ref, ċ − ċ_ref]`
+//! with `K` the discrete LQR gain of the exact-ZOH LIPM at the nominal rate. For the LQR
+//! controller the reference is the rest point (CoM and ZMP at the midpoint of the ankles plus
+//! `rest_offset_m`); for the MPC controller it is the MPC plan sampled at the current time (the
+//! plan is computed on another thread; a missing, failed or stale plan falls back to the LQR
+//! reference, counted in telemetry). The disturbance observer's force estimate `f̂` shifts the LQR
+//! reference ZMP by `f̂/(mω²)`, which cancels a sustained push at equilibrium (the MPC models
+//! `f̂` itself). An optional sliding-mode term adds `k·sat(s/φ)` with `k` from a disturbance
+//! bound. The normal loads follow from the CoM by the load split `t` (`N_L = t·m·g`), which
+//! fixes the load-split point `m = t·a_L + (1 − t)·a_R`; both feet get the same CoP offset
+//! `Δ = p − m`, clamped so that each foot's CoP stays inside its sole shrunk by the safety
 //! margin, and the ankle torques that place it are `τ_pitch = N·Δx/cos(q_roll)`,
 //! `τ_roll = −N·Δy`, sent as pure feed-forward (kp = kd = 0). Hip yaw is held at zero and the
-//! other leg joints by PD at the inverse kinematics of the upright pelvis at the rest CoM over the
-//! measured feet. Everything the tick touches is allocated in [`BalanceController::new`].
+//! other stance joints by PD at the inverse kinematics of the upright pelvis at the rest CoM.
+//!
+//! **Stepping.** When the capture point comes within `stepping.trigger_margin_m` of the support
+//! polygon's boundary (or the CoM would stop beyond the outer ankle, see
+//! [`crate::stepping`]), the leg on the side the motion goes (else the less loaded one) swings:
+//! the stance CoP is held at the point of the stance sole nearest the capture point (the most
+//! the ankle can do to slow it), the foothold is the capture point predicted at touchdown
+//! within the leg's reach, and the swing sole follows a minimum-jerk path there with a sine
+//! height profile, by inverse kinematics and PD. Touchdown is the measured sole reaching the
+//! ground; support then shifts to both feet and balance resumes about the new midpoint.
+//!
+//! **Foot lift** (`[controller.foot_lift]`): at `at_s` the CoM is moved over the stance ankle,
+//! the other foot is lifted for `hold_s`, put back where it was, and balance resumes.
+//!
+//! Everything the tick touches is allocated in [`BalanceController::new`].
 
-use crate::estimator::{Stance, StanceError, StanceEstimator, VelocityFilter};
-use crate::kinematics::rot_z;
+use crate::estimator::{StanceError, StanceEstimator, VelocityFilter};
+use crate::kinematics::{LegAngles, level_rotation, rot_z, yaw_of};
 use crate::lipm::{Lipm, LipmError, capture_point};
 use crate::lqr::{Lqr, LqrError, dlqr};
+use crate::mpc::{MpcInput, MpcParams, MpcPlan, halfplanes_of};
+use crate::observer::{DisturbanceObserver, ObserverParams};
+use crate::robust::{RobustParams, SlidingMode};
+use crate::stepping::{self, SteppingParams};
 use crate::support::{ConvexPolygon, FootPlacement};
 use ipc_types::process::RealtimeConfig;
 use ipc_types::robot::{ConfigError, JointKind, Leg, RobotConfig, parse_section};
 use ipc_types::{ControllerTelemetry, JointCommand, JointStateSample, MAX_JOINTS};
-use nalgebra::{Matrix1, Matrix2, Vector3};
+use nalgebra::{Matrix1, Matrix2, Matrix3, Vector3};
 use serde::Deserialize;
 
 /// PD gains of one joint, in joint space.
@@ -97,13 +125,66 @@ pub enum VelocitySource {
     JointVelocities,
 }
 
+/// Which balance law runs in double support.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// LQR about the rest point (default).
+    #[default]
+    Lqr,
+    /// LQR tracking of the MPC plan (solved on its own thread), LQR fallback.
+    Mpc,
+}
+
+impl ControllerKind {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Lqr => "lqr",
+            ControllerKind::Mpc => "mpc",
+        }
+    }
+}
+
+/// A scripted foot lift (`[controller.foot_lift]`): weight shift, single support, put back.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FootLift {
+    /// The foot to lift.
+    pub leg: Leg,
+    /// Controller time at which the weight shift starts, s.
+    pub at_s: f64,
+    /// How long the foot stays up, s.
+    pub hold_s: f64,
+    /// Sole height while lifted, m. Default 0.05.
+    #[serde(default = "default_lift_height")]
+    pub height_m: f64,
+    /// The CoM is shifted to this far inside the stance ankle (towards the lifted foot), m:
+    /// still over the stance sole, and less to travel back. Default 0.02.
+    #[serde(default = "default_lift_inset")]
+    pub com_inset_m: f64,
+}
+
+fn default_lift_inset() -> f64 {
+    0.02
+}
+
+fn default_lift_height() -> f64 {
+    0.05
+}
+
 /// The `[controller]` section of the robot description.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct BalanceParams {
+    /// Balance law: `lqr` (default) or `mpc`.
+    pub kind: ControllerKind,
     /// Control rate, Hz; the LQR gain is designed for this period. Default 1000.
     pub rate_hz: f64,
-    /// LQR weight on the CoM position error, 1/m². Default 100.
+    /// LQR weight on the CoM position error, 1/m². Default 15: a compliant stance whose
+    /// steady-state error under a sustained push (20 N: about 1.4 cm) the disturbance observer
+    /// removes (a stiffer 100 leaves about 7 mm without it). K ≈ [−2.57, −0.72 s]: closed-loop
+    /// poles near a critically damped pair at −4.4 rad/s per axis.
     pub q_position: f64,
     /// LQR weight on the CoM velocity, s²/m². Default 1.
     pub q_velocity: f64,
@@ -129,13 +210,24 @@ pub struct BalanceParams {
     /// default as a whole: keys it leaves out take [`RealtimeConfig`]'s own defaults (0, false,
     /// none), as in the hal's section.
     pub realtime: RealtimeConfig,
+    /// Capture-point stepping.
+    pub stepping: SteppingParams,
+    /// Disturbance observer.
+    pub observer: ObserverParams,
+    /// Sliding-mode robust term (off by default).
+    pub robust: RobustParams,
+    /// The MPC (used when `kind = "mpc"`).
+    pub mpc: MpcParams,
+    /// A scripted foot lift; none by default.
+    pub foot_lift: Option<FootLift>,
 }
 
 impl Default for BalanceParams {
     fn default() -> Self {
         Self {
+            kind: ControllerKind::Lqr,
             rate_hz: 1000.0,
-            q_position: 100.0,
+            q_position: 15.0,
             q_velocity: 1.0,
             r_zmp: 10.0,
             stale_ticks: 3,
@@ -149,6 +241,11 @@ impl Default for BalanceParams {
                 lock_memory: true,
                 cpu: None,
             },
+            stepping: SteppingParams::default(),
+            observer: ObserverParams::default(),
+            robust: RobustParams::default(),
+            mpc: MpcParams::default(),
+            foot_lift: None,
         }
     }
 }
@@ -249,6 +346,43 @@ impl BalanceParams {
                 format!("y must lie strictly between the ankles (|y| < {half_width} m), got {y}"),
             ));
         }
+        let sub = |section: &str, r: Result<(), (&'static str, String)>| {
+            r.map_err(|(field, message)| err(&format!("{section}.{field}"), message))
+        };
+        sub("stepping", self.stepping.validate())?;
+        sub("observer", self.observer.validate())?;
+        sub("robust", self.robust.validate())?;
+        sub("mpc", self.mpc.validate())?;
+        if let Some(l) = &self.foot_lift {
+            if !(l.at_s.is_finite() && l.at_s >= 0.0) {
+                return Err(err(
+                    "foot_lift.at_s",
+                    format!("must be ≥ 0 s, got {}", l.at_s),
+                ));
+            }
+            if !(l.hold_s.is_finite() && l.hold_s > 0.0) {
+                return Err(err(
+                    "foot_lift.hold_s",
+                    format!("must be > 0 s, got {}", l.hold_s),
+                ));
+            }
+            let inner = robot.geometry.sole.inner_m - self.cop_margin_m;
+            if !(l.com_inset_m.is_finite() && l.com_inset_m >= 0.0 && l.com_inset_m <= inner) {
+                return Err(err(
+                    "foot_lift.com_inset_m",
+                    format!(
+                        "must lie in [0, {inner}] m (the inner sole less the CoP margin), got {}",
+                        l.com_inset_m
+                    ),
+                ));
+            }
+            if !(l.height_m.is_finite() && l.height_m > 0.01 && l.height_m < 0.3) {
+                return Err(err(
+                    "foot_lift.height_m",
+                    format!("must lie in (0.01, 0.3) m, got {}", l.height_m),
+                ));
+            }
+        }
         for kind in [
             JointKind::HipYaw,
             JointKind::HipRoll,
@@ -302,6 +436,9 @@ pub enum BalanceError {
     /// No LQR gain exists for these weights.
     #[error("LQR design: {0}")]
     Lqr(#[from] LqrError),
+    /// The observer cannot be designed.
+    #[error("disturbance observer: {0}")]
+    Observer(String),
 }
 
 /// Why a tick produced no command; the loop should hold or damp. Small and `Copy` (tick path).
@@ -366,6 +503,33 @@ pub struct BalanceTelemetry {
     pub load_left: f64,
     /// Whether the LQR's ZMP was clamped to the reachable set this tick.
     pub cop_saturated: bool,
+    /// The point balance returns the CoM to (world), m.
+    pub rest_m: [f64; 2],
+    /// Observer force estimate, N (zero with the observer off).
+    pub observer_force_n: [f64; 2],
+    /// Support phase.
+    pub phase: Phase,
+    /// Steps completed (touchdowns of capture steps) since start.
+    pub steps_taken: u32,
+    /// This tick tracked an MPC plan.
+    pub used_plan: bool,
+    /// This tick wanted an MPC plan (kind = mpc, double support) but had none usable.
+    pub plan_fallback: bool,
+}
+
+/// Support phase, as in telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u32)]
+pub enum Phase {
+    /// Both feet on the ground, balancing.
+    #[default]
+    Double = 0,
+    /// Moving the CoM over one foot before a foot lift.
+    Shift = 1,
+    /// A capture step is in the air.
+    Step = 2,
+    /// A scripted foot lift is in the air.
+    Lift = 3,
 }
 
 impl BalanceTelemetry {
@@ -378,6 +542,11 @@ impl BalanceTelemetry {
         t.zmp_estimated_m = self.zmp_estimated_m;
         t.capture_point_m = self.capture_point_m;
         t.zmp_margin_m = self.zmp_margin_m;
+        t.capture_point_margin_m = self.capture_point_margin_m;
+        t.rest_m = self.rest_m;
+        t.observer_force_n = self.observer_force_n;
+        t.phase = self.phase as u32;
+        t.steps_taken = self.steps_taken;
     }
 }
 
@@ -420,6 +589,59 @@ struct LegJoints {
     torque_limit_nm: [f64; 6],
 }
 
+/// A foot in the air: a capture step or a scripted lift.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Swing {
+    leg: Leg,
+    lift: bool,
+    started_s: f64,
+    duration_s: f64,
+    height_m: f64,
+    from_m: [f64; 2],
+    to_m: [f64; 2],
+    /// The last reachable IK solution of the swing leg.
+    last_q: LegAngles,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Support {
+    Double,
+    Shift { stance: Leg, since_s: f64 },
+    Swing(Swing),
+}
+
+/// How far below the ground the swing sole is commanded once its trajectory has ended, so that
+/// it meets the ground, m.
+const PRESS_M: f64 = 0.01;
+/// A swing sole this close to the stance sole's height counts as landed, m.
+const TOUCHDOWN_HEIGHT_M: f64 = 0.003;
+/// A touchdown is accepted only after this fraction of the swing (the foot must have risen).
+const TOUCHDOWN_AFTER: f64 = 0.5;
+/// A foot whose sole is this much higher than the other's has left the ground, m.
+const LOST_CONTACT_M: f64 = 0.008;
+/// A stance leg this much beyond `stepping.max_reach_m` from its hip must step, m.
+const STRETCH_MARGIN_M: f64 = 0.03;
+/// Rising and lowering fraction of a foot lift's duration.
+const LIFT_RAMP: f64 = 0.25;
+/// Weight shift done when the CoM is this close to the stance ankle (m) and this slow (m/s).
+const SHIFT_DONE_M: f64 = 0.012;
+const SHIFT_DONE_M_S: f64 = 0.03;
+/// A weight shift that has not converged after this long lifts anyway, s.
+const SHIFT_TIMEOUT_S: f64 = 3.0;
+
+/// What one tick estimated from the joints: FK levelled by the sole normals, odometry CoM.
+#[derive(Debug, Clone, Copy)]
+struct Kinematics {
+    /// Ankle relative to the CoM, levelled pelvis frame, m.
+    ankle: [Vector3<f64>; 2],
+    /// Sole point relative to the CoM, levelled pelvis frame, m.
+    sole: [Vector3<f64>; 2],
+    /// Foot yaw relative to the pelvis heading, rad.
+    yaw: [f64; 2],
+    /// Levelling rotation (pelvis → gravity-aligned).
+    level: Matrix3<f64>,
+}
+
 /// The balance controller. Build it once with [`BalanceController::new`]; [`Self::tick`] then
 /// allocates nothing.
 #[derive(Debug, Clone)]
@@ -427,8 +649,12 @@ pub struct BalanceController {
     params: BalanceParams,
     estimator: StanceEstimator,
     filter: VelocityFilter<2>,
+    observer: DisturbanceObserver,
+    observer_primed: bool,
+    robust: SlidingMode,
     lqr: Lqr<2, 1>,
     omega_per_s: f64,
+    mass_kg: f64,
     weight_n: f64,
     com_height_m: f64,
     sole_bounds: [[f64; 4]; 2],
@@ -437,10 +663,21 @@ pub struct BalanceController {
     legs: [LegJoints; 2],
     joint_count: usize,
     scratch: [[f64; MAX_JOINTS]; 3],
+    // Odometry and support state.
+    time_s: f64,
+    feet_w: [[f64; 2]; 2],
+    odometry_started: bool,
+    support: Support,
+    last_touchdown_s: f64,
+    steps_taken: u32,
+    lift_done: bool,
+    last_zmp_est: [f64; 2],
+    mpc_input: MpcInput,
 }
 
 impl BalanceController {
-    /// Validates `params` against the robot and designs the LQR gain for the nominal period.
+    /// Validates `params` against the robot and designs the LQR gain and the observer for the
+    /// nominal period.
     pub fn new(robot: &RobotConfig, params: &BalanceParams) -> Result<Self, BalanceError> {
         params.validate(robot)?;
         let g = &robot.geometry;
@@ -470,6 +707,10 @@ impl BalanceController {
                 torque_limit_nm: index.map(|i| robot.joints[i].torque_limit_nm()),
             }
         });
+        let observer = DisturbanceObserver::new(&params.observer, lipm.omega_per_s, g.mass_kg, dt)
+            .map_err(|e| BalanceError::Observer(e.to_string()))?;
+        let robust = SlidingMode::new(&params.robust, lipm.omega_per_s, g.mass_kg)
+            .map_err(|e| BalanceError::Observer(format!("sliding-mode term: {e}")))?;
         Ok(Self {
             params: params.clone(),
             estimator: StanceEstimator::new(robot),
@@ -478,8 +719,12 @@ impl BalanceController {
                 field: "controller.velocity_cutoff_hz".into(),
                 message: e.to_string(),
             })?,
+            observer,
+            observer_primed: false,
+            robust,
             lqr,
             omega_per_s: lipm.omega_per_s,
+            mass_kg: g.mass_kg,
             weight_n: g.mass_kg * g.gravity_m_s2,
             com_height_m: g.com_height_m,
             sole_bounds,
@@ -487,6 +732,15 @@ impl BalanceController {
             legs,
             joint_count: robot.joints.len(),
             scratch: [[0.0; MAX_JOINTS]; 3],
+            time_s: 0.0,
+            feet_w: [[0.0; 2]; 2],
+            odometry_started: false,
+            support: Support::Double,
+            last_touchdown_s: f64::NEG_INFINITY,
+            steps_taken: 0,
+            lift_done: false,
+            last_zmp_est: [0.0; 2],
+            mpc_input: MpcInput::default(),
         })
     }
 
@@ -510,10 +764,22 @@ impl BalanceController {
         self.reach
     }
 
-    /// Forgets the velocity estimate (call after a gap in the joint data, before resuming).
-    /// allocates: no, blocks: no.
+    /// Controller time: the sum of the tick periods so far, s.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// The MPC problem for the state of the last tick (double support; the MPC thread solves
+    /// it). allocates: no, blocks: no.
+    pub fn mpc_input(&self) -> &MpcInput {
+        &self.mpc_input
+    }
+
+    /// Forgets the velocity and force estimates (call after a gap in the joint data, before
+    /// resuming). allocates: no, blocks: no.
     pub fn reset(&mut self) {
         self.filter.reset();
+        self.observer_primed = false;
     }
 
     /// One control tick from a hal sample: copies positions, velocities and torques out of it
@@ -543,9 +809,7 @@ impl BalanceController {
         self.tick(&q[..n], &qd[..n], &tau[..n], dt_s, out)
     }
 
-    /// One control tick. `q` (rad), `qd` (rad/s) and `tau` (N·m, measured) are indexed by robot
-    /// joint index; `dt_s` is the time since the previous tick; `out[i]` receives joint `i`'s
-    /// command (entries beyond the joint count are left alone). On error `out` is untouched.
+    /// One control tick without an MPC plan; see [`Self::tick_with_plan`].
     /// allocates: no, blocks: no.
     pub fn tick(
         &mut self,
@@ -553,6 +817,67 @@ impl BalanceController {
         qd: &[f64],
         tau: &[f64],
         dt_s: f64,
+        out: &mut [JointCommand],
+    ) -> Result<BalanceTelemetry, TickError> {
+        self.tick_with_plan(q, qd, tau, dt_s, None, out)
+    }
+
+    /// Which feet carry weight in the current support phase.
+    fn contact(&self) -> [bool; 2] {
+        match self.support {
+            Support::Double | Support::Shift { .. } => [true, true],
+            Support::Swing(s) => {
+                let mut c = [true, true];
+                c[s.leg as usize] = false;
+                c
+            }
+        }
+    }
+
+    /// Leg FK levelled by the sole normals of the feet in `contact`. allocates: no.
+    fn kinematics(&self, q: &[f64], contact: [bool; 2]) -> Kinematics {
+        let legs = self.estimator.legs();
+        let poses = Leg::BOTH.map(|leg| legs.forward(leg, &self.estimator.leg_angles(q, leg)));
+        let mut normal = Vector3::zeros();
+        for leg in Leg::BOTH {
+            if contact[leg as usize] {
+                normal += poses[leg as usize].foot_rotation * Vector3::z();
+            }
+        }
+        let level = level_rotation(&normal);
+        Kinematics {
+            ankle: poses.map(|p| level * p.ankle_m),
+            sole: poses.map(|p| level * p.sole_m),
+            yaw: poses.map(|p| yaw_of(&(level * p.foot_rotation))),
+            level,
+        }
+    }
+
+    /// World CoM from the feet in contact. allocates: no.
+    fn com_world(&self, k: &Kinematics, contact: [bool; 2]) -> [f64; 2] {
+        let (mut c, mut n) = ([0.0; 2], 0.0);
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            if contact[i] {
+                c[0] += self.feet_w[i][0] - k.ankle[i].x;
+                c[1] += self.feet_w[i][1] - k.ankle[i].y;
+                n += 1.0;
+            }
+        }
+        [c[0] / n, c[1] / n]
+    }
+
+    /// One control tick. `q` (rad), `qd` (rad/s) and `tau` (N·m, measured) are indexed by robot
+    /// joint index; `dt_s` is the time since the previous tick; `plan` is the newest MPC plan
+    /// (used with `kind = "mpc"`); `out[i]` receives joint `i`'s command (entries beyond the
+    /// joint count are left alone). On error `out` is untouched. allocates: no, blocks: no.
+    pub fn tick_with_plan(
+        &mut self,
+        q: &[f64],
+        qd: &[f64],
+        tau: &[f64],
+        dt_s: f64,
+        plan: Option<&MpcPlan>,
         out: &mut [JointCommand],
     ) -> Result<BalanceTelemetry, TickError> {
         let n = self.joint_count;
@@ -575,6 +900,9 @@ impl BalanceController {
         }
         for leg in &self.legs {
             for &i in &leg.index {
+                if !q[i].is_finite() {
+                    return Err(TickError::Stance(StanceError::NonFinite { joint: i }));
+                }
                 if !qd[i].is_finite() {
                     return Err(TickError::NonFinite {
                         joint: i,
@@ -589,78 +917,384 @@ impl BalanceController {
                 }
             }
         }
-        let stance = self.estimator.estimate(q)?;
-        let c = stance.com_m;
-        let v = match self.params.velocity_source {
-            VelocitySource::Filter => self.filter.update(&c, dt_s),
-            VelocitySource::JointVelocities => self.jacobian_velocity(q, qd)?,
-        };
-        let [al, ar] = stance.ankle_xy_m;
-
-        // LQR about the rest point (CoM and ZMP coincide at rest).
-        let rest = self.params.rest_offset_m;
-        let [kc, kv] = self.gain();
-        let p_lqr = [0, 1].map(|i| rest[i] - kc * (c[i] - rest[i]) - kv * v[i]);
-
-        // Load split and the reachable set around the load-split point.
-        let t = load_split(c, al, ar);
-        let split = [0, 1].map(|i| t * al[i] + (1.0 - t) * ar[i]);
-        let raw = [p_lqr[0] - split[0], p_lqr[1] - split[1]];
-        let delta = [
-            raw[0].clamp(self.reach[0], self.reach[1]),
-            raw[1].clamp(self.reach[2], self.reach[3]),
-        ];
-        let saturated = delta != raw;
-        let p_des = [split[0] + delta[0], split[1] + delta[1]];
-        let loads = [t * self.weight_n, (1.0 - t) * self.weight_n];
-
-        // Rest posture: upright pelvis at the rest CoM and nominal height over the measured soles,
-        // feet along the pelvis heading (hip yaw 0).
-        let rest_com = Vector3::new(rest[0], rest[1], self.com_height_m);
-        let mut targets = [[0.0; 6]; 2];
-        for leg in Leg::BOTH {
-            let a = stance.ankle_xy_m[leg as usize];
-            let sole = Vector3::new(a[0], a[1], 0.0) - rest_com;
-            targets[leg as usize] = self
-                .estimator
-                .legs()
-                .inverse(leg, &sole, 0.0)
-                .map_err(|_| TickError::RestPostureUnreachable { leg })?;
+        let contact = self.contact();
+        let kin = self.kinematics(q, contact);
+        let mut feet_w = self.feet_w;
+        if !self.odometry_started {
+            let mid = [
+                (kin.ankle[0].x + kin.ankle[1].x) / 2.0,
+                (kin.ankle[0].y + kin.ankle[1].y) / 2.0,
+            ];
+            feet_w = [0, 1].map(|i| [kin.ankle[i].x - mid[0], kin.ankle[i].y - mid[1]]);
         }
-
-        // Estimated ZMP from the measured torques, in the support frame.
-        let mut loaded = [0.0; 2];
+        // Rest posture first: an unreachable one is an error, and nothing may change before it.
+        let c = {
+            let saved = self.feet_w;
+            self.feet_w = feet_w;
+            let c = self.com_world(&kin, contact);
+            self.feet_w = saved;
+            c
+        };
+        let rest_com_rel = |rest: [f64; 2], foot: [f64; 2]| {
+            Vector3::new(foot[0] - rest[0], foot[1] - rest[1], -self.com_height_m)
+        };
+        let double_rest = {
+            let r = self.params.rest_offset_m;
+            [
+                (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
+                (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
+            ]
+        };
+        let mut stance_targets = [[0.0; 6]; 2];
         for leg in Leg::BOTH {
-            let lj = &self.legs[leg as usize];
+            let i = leg as usize;
+            if !contact[i] {
+                continue;
+            }
+            // Double support holds the posture of the rest CoM; if the leg cannot reach that
+            // (a stretched leg after a push), and in single support, the current CoM's.
+            let legs = self.estimator.legs();
+            let at = |centre: [f64; 2]| {
+                legs.inverse(
+                    leg,
+                    &(kin.level.transpose() * rest_com_rel(centre, feet_w[i])),
+                    0.0,
+                )
+            };
+            stance_targets[i] = if contact == [true, true] {
+                at(double_rest)
+                    .or_else(|_| at(c))
+                    .map_err(|_| TickError::RestPostureUnreachable { leg })?
+            } else {
+                // One foot carries the robot: hold the leg where it is if even the current CoM
+                // is out of its reach (its torques do not move a LIPM body; the ankle's do).
+                at(c).unwrap_or_else(|_| self.estimator.leg_angles(q, leg))
+            };
+        }
+        self.feet_w = feet_w;
+        self.odometry_started = true;
+        self.time_s += dt_s;
+        let now = self.time_s;
+
+        // Velocity, and the force estimate from the ZMP the measured torques produced.
+        let v_filter = self.filter.update(&c, dt_s);
+        let v_meas = match self.params.velocity_source {
+            VelocitySource::Filter => v_filter,
+            VelocitySource::JointVelocities => self.jacobian_velocity(q, qd, contact)?,
+        };
+        let loads_share = match self.support {
+            Support::Swing(s) => {
+                if s.leg == Leg::Left {
+                    0.0
+                } else {
+                    1.0
+                }
+            }
+            _ => load_split(c, feet_w[0], feet_w[1]),
+        };
+        let loads = [
+            loads_share * self.weight_n,
+            (1.0 - loads_share) * self.weight_n,
+        ];
+        let mut zmp_est = [0.0; 2];
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            if !contact[i] {
+                continue;
+            }
+            let lj = &self.legs[i];
             let f = loaded_cop_offset(
                 tau[lj.index[JointKind::AnklePitch as usize]],
                 tau[lj.index[JointKind::AnkleRoll as usize]],
                 q[lj.index[JointKind::AnkleRoll as usize]],
             );
-            let w = rot_z(stance.foot_yaw_rad[leg as usize]) * Vector3::new(f[0], f[1], 0.0);
-            loaded[0] += w.x;
-            loaded[1] += w.y;
+            let w = rot_z(kin.yaw[i]) * Vector3::new(f[0], f[1], 0.0);
+            zmp_est[0] += (loads[i] * feet_w[i][0] + w.x) / self.weight_n;
+            zmp_est[1] += (loads[i] * feet_w[i][1] + w.y) / self.weight_n;
         }
-        let zmp_est = [
-            split[0] + loaded[0] / self.weight_n,
-            split[1] + loaded[1] / self.weight_n,
+        self.last_zmp_est = zmp_est;
+        let (v, force) = if self.params.observer.enabled {
+            if self.observer_primed {
+                let e = self.observer.update(c, zmp_est);
+                let v = match self.params.velocity_source {
+                    VelocitySource::Filter => e.com_vel_m_s,
+                    VelocitySource::JointVelocities => v_meas,
+                };
+                (v, e.force_n)
+            } else {
+                // First sample (or after a reset): start from the measurement, no force yet.
+                self.observer.reset(c, v_meas);
+                self.observer_primed = true;
+                (v_meas, [0.0; 2])
+            }
+        } else {
+            (v_meas, [0.0; 2])
+        };
+        let w = self.omega_per_s;
+        let xi = [0, 1].map(|i| capture_point(c[i], v[i], w));
+        let force_shift = [0, 1].map(|i| force[i] / (self.mass_kg * w * w));
+
+        // Support phase transitions.
+        let polygon = self.support_polygon(&kin, contact);
+        let cp_margin = polygon.signed_distance(xi);
+        let mut steps_taken = self.steps_taken;
+        let mut support = self.support;
+        match support {
+            Support::Double => {
+                let lift_due = self
+                    .params
+                    .foot_lift
+                    .filter(|l| !self.lift_done && now >= l.at_s);
+                // A foot the plant (or the world) took off the ground, or a leg stretched past
+                // its reach, must step whatever the capture point says.
+                let forced = Leg::BOTH.into_iter().find(|&leg| {
+                    let i = leg as usize;
+                    let lifted = kin.sole[i].z - kin.sole[1 - i].z > LOST_CONTACT_M;
+                    let hip = self.estimator.legs().hip(leg);
+                    let stretch = (kin.ankle[i].x - hip.x).hypot(kin.ankle[i].y - hip.y);
+                    lifted || stretch > self.params.stepping.max_reach_m + STRETCH_MARGIN_M
+                });
+                let start = |leg: Leg| {
+                    Support::Swing(Swing {
+                        leg,
+                        lift: false,
+                        started_s: now,
+                        duration_s: self.params.stepping.swing_time_s,
+                        height_m: self.params.stepping.step_height_m,
+                        from_m: feet_w[leg as usize],
+                        to_m: feet_w[leg as usize],
+                        last_q: self.estimator.leg_angles(q, leg),
+                    })
+                };
+                if let Some(l) = lift_due {
+                    let stance = other(l.leg);
+                    support = Support::Shift {
+                        stance,
+                        since_s: now,
+                    };
+                } else if let Some(leg) = forced.filter(|_| self.params.stepping.enabled) {
+                    support = start(leg);
+                } else if self.params.stepping.enabled
+                    && now - self.last_touchdown_s >= self.params.stepping.settle_s
+                    && self.should_step(c, v, xi, cp_margin)
+                {
+                    support = start(self.swing_leg(xi, double_rest, loads_share));
+                }
+            }
+            Support::Shift { stance, since_s } => {
+                let a = self.lift_com_target(stance);
+                let d = (c[0] - a[0]).hypot(c[1] - a[1]);
+                if (d < SHIFT_DONE_M && v[0].hypot(v[1]) < SHIFT_DONE_M_S)
+                    || now - since_s > SHIFT_TIMEOUT_S
+                {
+                    let l = self
+                        .params
+                        .foot_lift
+                        .expect("a shift comes from a foot lift");
+                    let leg = other(stance);
+                    support = Support::Swing(Swing {
+                        leg,
+                        lift: true,
+                        started_s: now,
+                        duration_s: l.hold_s,
+                        height_m: l.height_m,
+                        from_m: feet_w[leg as usize],
+                        to_m: feet_w[leg as usize],
+                        last_q: self.estimator.leg_angles(q, leg),
+                    });
+                }
+            }
+            Support::Swing(s) => {
+                let phase = (now - s.started_s) / s.duration_s;
+                let i = s.leg as usize;
+                let st = 1 - i;
+                let height = kin.sole[i].z - kin.sole[st].z;
+                if phase >= TOUCHDOWN_AFTER && height <= TOUCHDOWN_HEIGHT_M {
+                    self.feet_w[i] = [c[0] + kin.ankle[i].x, c[1] + kin.ankle[i].y];
+                    self.last_touchdown_s = now;
+                    if s.lift {
+                        self.lift_done = true;
+                    } else {
+                        steps_taken += 1;
+                    }
+                    support = Support::Double;
+                }
+            }
+        }
+        let contact_next = match support {
+            Support::Swing(s) => {
+                let mut k = [true, true];
+                k[s.leg as usize] = false;
+                k
+            }
+            _ => [true, true],
+        };
+        let feet_w = self.feet_w;
+
+        // The balance law: desired ZMP and where it may go.
+        let mut used_plan = false;
+        let mut plan_fallback = false;
+        let (rest, p_target, split, reach, loads) = match support {
+            Support::Double | Support::Shift { .. } => {
+                let rest = match support {
+                    Support::Shift { stance, .. } => self.lift_com_target(stance),
+                    _ => {
+                        let r = self.params.rest_offset_m;
+                        [
+                            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
+                            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
+                        ]
+                    }
+                };
+                let mut c_ref = rest;
+                let mut v_ref = [0.0; 2];
+                let mut p_ref = [rest[0] + force_shift[0], rest[1] + force_shift[1]];
+                if self.params.kind == ControllerKind::Mpc && matches!(support, Support::Double) {
+                    let pt = plan
+                        .filter(|p| p.valid && now - p.time_s <= self.params.mpc.max_plan_age_s)
+                        .and_then(|p| p.sample(now));
+                    match pt {
+                        Some(pt) => {
+                            c_ref = pt.com_m;
+                            v_ref = pt.com_vel_m_s;
+                            p_ref = pt.zmp_m;
+                            used_plan = true;
+                        }
+                        None => plan_fallback = true,
+                    }
+                }
+                let p = self.balance_zmp(c, v, c_ref, v_ref, p_ref);
+                let t = load_split(c, feet_w[0], feet_w[1]);
+                let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
+                (
+                    rest,
+                    p,
+                    split,
+                    self.reach,
+                    [t * self.weight_n, (1.0 - t) * self.weight_n],
+                )
+            }
+            Support::Swing(s) => {
+                let st = other(s.leg) as usize;
+                let a = feet_w[st];
+                let m = self.params.cop_margin_m;
+                let b = self.sole_bounds[st];
+                let reach = [b[0] + m, b[1] - m, b[2] + m, b[3] - m];
+                let p = if s.lift {
+                    // Over the stance foot; in the lowering ramp, already towards the middle
+                    // (the CoP at the stance sole's inner edge gives the return a head start).
+                    let phase = (now - s.started_s) / s.duration_s;
+                    let target = if phase > 1.0 - LIFT_RAMP {
+                        let r = self.params.rest_offset_m;
+                        [
+                            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
+                            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
+                        ]
+                    } else {
+                        self.lift_com_target(other(s.leg))
+                    };
+                    self.balance_zmp(
+                        c,
+                        v,
+                        target,
+                        [0.0; 2],
+                        [target[0] + force_shift[0], target[1] + force_shift[1]],
+                    )
+                } else {
+                    // Capture step: hold the CoP as near the capture point as the sole allows.
+                    xi
+                };
+                let mut loads = [0.0; 2];
+                loads[st] = self.weight_n;
+                (a, p, a, reach, loads)
+            }
+        };
+        let raw = [p_target[0] - split[0], p_target[1] - split[1]];
+        let delta = [
+            raw[0].clamp(reach[0], reach[1]),
+            raw[1].clamp(reach[2], reach[3]),
         ];
-        let polygon = self.support_polygon(&stance);
-        let xi = [0, 1].map(|i| capture_point(c[i], v[i], self.omega_per_s));
+        let saturated = (delta[0] - raw[0]).abs() > 1e-12 || (delta[1] - raw[1]).abs() > 1e-12;
+        let p_des = [split[0] + delta[0], split[1] + delta[1]];
+
+        // Swing foot: plan the foothold and the sole target.
+        let mut swing_q: Option<(Leg, LegAngles)> = None;
+        if let Support::Swing(mut s) = support {
+            let phase = ((now - s.started_s) / s.duration_s).max(0.0);
+            let i = s.leg as usize;
+            let st = 1 - i;
+            if !s.lift && phase < self.params.stepping.replan_until {
+                let t_rem = (s.duration_s - (now - s.started_s)).max(0.0);
+                let xi_td =
+                    stepping::predict_capture_point(xi, p_des, force, w, self.mass_kg, t_rem);
+                let c_td = stepping::predict_com(c, v, p_des, force, w, self.mass_kg, t_rem);
+                let hip = self.estimator.legs().hip(s.leg);
+                let hip_td = [c_td[0] + hip.x, c_td[1] + hip.y];
+                s.to_m = stepping::foothold(
+                    xi_td,
+                    hip_td,
+                    feet_w[st],
+                    s.leg.side(),
+                    self.params.stepping.max_reach_m,
+                    self.params.stepping.min_foot_separation_m,
+                );
+            }
+            let blend = stepping::min_jerk(phase);
+            let target = [0, 1].map(|k| s.from_m[k] + (s.to_m[k] - s.from_m[k]) * blend);
+            let z = if s.lift {
+                stepping::lift_height(phase, LIFT_RAMP, s.height_m, PRESS_M)
+            } else {
+                stepping::step_height(phase, s.height_m, PRESS_M)
+            };
+            let sole_level = Vector3::new(target[0] - c[0], target[1] - c[1], kin.sole[st].z + z);
+            let sole = kin.level.transpose() * sole_level;
+            if let Ok(a) = self.estimator.legs().inverse(s.leg, &sole, 0.0) {
+                s.last_q = a;
+            }
+            swing_q = Some((s.leg, s.last_q));
+            support = Support::Swing(s);
+        }
 
         // Commands.
         for leg in Leg::BOTH {
-            let lj = &self.legs[leg as usize];
-            let target = &targets[leg as usize];
-            // Δ is in the support frame; each foot's CoP relation holds in its own frame.
-            let d =
-                rot_z(-stance.foot_yaw_rad[leg as usize]) * Vector3::new(delta[0], delta[1], 0.0);
+            let i = leg as usize;
+            let lj = &self.legs[i];
+            if let Some((sl, sq)) = swing_q.filter(|(sl, _)| *sl == leg) {
+                let _ = sl;
+                let g = &self.params.stepping.swing_gains;
+                for kind in JointKind::CHAIN {
+                    let k = kind as usize;
+                    let gains = match kind {
+                        JointKind::HipYaw => g.hip_yaw,
+                        JointKind::HipRoll => g.hip_roll,
+                        JointKind::HipPitch => g.hip_pitch,
+                        JointKind::Knee => g.knee,
+                        JointKind::AnklePitch | JointKind::AnkleRoll => g.ankle,
+                    };
+                    let target = if kind == JointKind::HipYaw {
+                        0.0
+                    } else {
+                        sq[k]
+                    };
+                    out[lj.index[k]] = JointCommand {
+                        position_rad: target.clamp(lj.min_rad[k], lj.max_rad[k]),
+                        velocity_rad_s: 0.0,
+                        kp_nm_per_rad: gains.kp_nm_per_rad,
+                        kd_nm_s_per_rad: gains.kd_nm_s_per_rad,
+                        torque_ff_nm: 0.0,
+                    };
+                }
+                continue;
+            }
+            let target = &stance_targets[i];
+            // Δ is in the world frame; each foot's CoP relation holds in its own frame.
+            let d = rot_z(-kin.yaw[i]) * Vector3::new(delta[0], delta[1], 0.0);
             let roll = q[lj.index[JointKind::AnkleRoll as usize]];
-            let (tp, tr) = ankle_torques_for_cop([d.x, d.y], loads[leg as usize], roll);
+            let (tp, tr) = ankle_torques_for_cop([d.x, d.y], loads[i], roll);
             for kind in JointKind::CHAIN {
                 let k = kind as usize;
-                let i = lj.index[k];
-                out[i] = match self.params.stance_gains.of(kind) {
+                let idx = lj.index[k];
+                out[idx] = match self.params.stance_gains.of(kind) {
                     Some(g) => JointCommand {
                         position_rad: if kind == JointKind::HipYaw {
                             0.0
@@ -681,7 +1315,7 @@ impl BalanceController {
                         };
                         let cap = lj.torque_limit_nm[k];
                         JointCommand {
-                            position_rad: q[i].clamp(lj.min_rad[k], lj.max_rad[k]),
+                            position_rad: q[idx].clamp(lj.min_rad[k], lj.max_rad[k]),
                             velocity_rad_s: 0.0,
                             kp_nm_per_rad: 0.0,
                             kd_nm_s_per_rad: 0.0,
@@ -692,34 +1326,181 @@ impl BalanceController {
             }
         }
 
+        // The MPC's next problem: the double-support state and polygon.
+        let acc = [0, 1].map(|i| w * w * (c[i] - zmp_est[i]) + force[i] / self.mass_kg);
+        let double_poly = self.support_polygon(&kin, [true, true]);
+        let (edges, edge_count) = halfplanes_of(double_poly.vertices());
+        let r = self.params.rest_offset_m;
+        let mid_rest = [
+            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
+            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
+        ];
+        self.mpc_input = MpcInput {
+            time_s: now,
+            com_m: c,
+            com_vel_m_s: v,
+            com_acc_m_s2: acc,
+            com_ref_m: mid_rest,
+            velocity_ref_m_s: [0.0; 2],
+            zmp_ref_m: [mid_rest[0] + force_shift[0], mid_rest[1] + force_shift[1]],
+            edges,
+            edge_count,
+            external_force_n: force,
+        };
+        let _ = contact_next;
+        self.support = support;
+        self.steps_taken = steps_taken;
+        let poly_now = self.support_polygon(&kin, self.contact());
         Ok(BalanceTelemetry {
             com_m: c,
             com_vel_m_s: v,
-            com_height_m: stance.com_height_m,
+            com_height_m: -(kin.sole[0].z + kin.sole[1].z) / 2.0,
             zmp_desired_m: p_des,
             zmp_estimated_m: zmp_est,
             capture_point_m: xi,
-            zmp_margin_m: polygon.signed_distance(zmp_est),
-            capture_point_margin_m: polygon.signed_distance(xi),
-            load_left: t,
+            zmp_margin_m: poly_now.signed_distance(zmp_est),
+            capture_point_margin_m: poly_now.signed_distance(xi),
+            load_left: loads[0] / self.weight_n,
             cop_saturated: saturated,
+            rest_m: rest,
+            observer_force_n: force,
+            phase: match support {
+                Support::Double => Phase::Double,
+                Support::Shift { .. } => Phase::Shift,
+                Support::Swing(s) if s.lift => Phase::Lift,
+                Support::Swing(_) => Phase::Step,
+            },
+            steps_taken,
+            used_plan,
+            plan_fallback,
         })
     }
 
-    /// Support polygon of both soles in the support frame. allocates: no, blocks: no.
-    fn support_polygon(&self, stance: &Stance) -> ConvexPolygon {
-        let feet = Leg::BOTH.map(|leg| FootPlacement {
-            ankle_xy_m: stance.ankle_xy_m[leg as usize],
-            yaw_rad: stance.foot_yaw_rad[leg as usize],
-            sole_bounds_m: self.sole_bounds[leg as usize],
-        });
-        // Two finite feet never exceed the capacity; the estimate is finite.
-        ConvexPolygon::from_feet(&feet).unwrap_or(ConvexPolygon::EMPTY)
+    /// Where a foot lift holds the CoM: over the stance ankle, `com_inset_m` towards the other
+    /// foot. allocates: no.
+    fn lift_com_target(&self, stance: Leg) -> [f64; 2] {
+        let a = self.feet_w[stance as usize];
+        let o = self.feet_w[other(stance) as usize];
+        let inset = self.params.foot_lift.map(|l| l.com_inset_m).unwrap_or(0.0);
+        let (dx, dy) = (o[0] - a[0], o[1] - a[1]);
+        let len = dx.hypot(dy).max(1e-9);
+        [a[0] + dx / len * inset, a[1] + dy / len * inset]
     }
 
-    /// CoM velocity from the joint velocities: the directional derivative of the stance
-    /// estimate along `qd`, by a central difference. allocates: no, blocks: no.
-    fn jacobian_velocity(&mut self, q: &[f64], qd: &[f64]) -> Result<[f64; 2], TickError> {
+    /// LQR (plus observer shift, already in `p_ref`, and the optional sliding-mode term) about a
+    /// reference. allocates: no.
+    fn balance_zmp(
+        &self,
+        c: [f64; 2],
+        v: [f64; 2],
+        c_ref: [f64; 2],
+        v_ref: [f64; 2],
+        p_ref: [f64; 2],
+    ) -> [f64; 2] {
+        let [kc, kv] = self.gain();
+        let e = [c[0] - c_ref[0], c[1] - c_ref[1]];
+        let ed = [v[0] - v_ref[0], v[1] - v_ref[1]];
+        let smc = if self.params.robust.enabled {
+            self.robust.correction(e, ed)
+        } else {
+            [0.0; 2]
+        };
+        [0, 1].map(|i| p_ref[i] - kc * e[i] - kv * ed[i] + smc[i])
+    }
+
+    /// Whether the ankles can no longer stop the CoM: the capture point near the polygon edge,
+    /// or the CoM's stopping point along the ankle line (decelerated at the most the shared CoP
+    /// offset can do) beyond the outer ankle. allocates: no.
+    fn should_step(&self, c: [f64; 2], v: [f64; 2], _xi: [f64; 2], cp_margin: f64) -> bool {
+        if cp_margin < self.params.stepping.trigger_margin_m {
+            return true;
+        }
+        let [l, r] = self.feet_w;
+        let d = [l[0] - r[0], l[1] - r[1]];
+        let len = d[0].hypot(d[1]);
+        if len < 1e-6 {
+            return false;
+        }
+        let u = [d[0] / len, d[1] / len];
+        let mid = [(l[0] + r[0]) / 2.0, (l[1] + r[1]) / 2.0];
+        let s = (c[0] - mid[0]) * u[0] + (c[1] - mid[1]) * u[1];
+        let sv = v[0] * u[0] + v[1] * u[1];
+        // The offset available against the motion, along u.
+        let [x0, x1, y0, y1] = self.reach;
+        let along = if sv > 0.0 {
+            u[0].abs() * if u[0] > 0.0 { -x0 } else { x1 }
+                + u[1].abs() * if u[1] > 0.0 { -y0 } else { y1 }
+        } else {
+            u[0].abs() * if u[0] > 0.0 { x1 } else { -x0 }
+                + u[1].abs() * if u[1] > 0.0 { y1 } else { -y0 }
+        };
+        let a_max = self.omega_per_s * self.omega_per_s * along.max(1e-3);
+        let stop = s + sv * sv.abs() / (2.0 * a_max);
+        // Past the outer ankle the single-foot LIPM takes over, with the CoP up to the sole
+        // edge less the margin.
+        let sole = self.sole_bounds[0];
+        let beyond = (sole[3].min(-sole[2]) - self.params.cop_margin_m).max(0.0);
+        stop.abs() > len / 2.0 + beyond
+    }
+
+    /// The leg that steps: the one on the side the capture point moves to, else the less
+    /// loaded one. allocates: no.
+    fn swing_leg(&self, xi: [f64; 2], rest: [f64; 2], left_share: f64) -> Leg {
+        // A foot whose sole already holds the capture point (inside it by the CoP margin) can
+        // capture alone once the other foot is off the ground: the other one steps.
+        let m = self.params.cop_margin_m;
+        let inside = Leg::BOTH.map(|leg| {
+            let a = self.feet_w[leg as usize];
+            let [x0, x1, y0, y1] = self.sole_bounds[leg as usize];
+            xi[0] > a[0] + x0 + m
+                && xi[0] < a[0] + x1 - m
+                && xi[1] > a[1] + y0 + m
+                && xi[1] < a[1] + y1 - m
+        });
+        match inside {
+            [true, false] => return Leg::Right,
+            [false, true] => return Leg::Left,
+            _ => {}
+        }
+        let [l, r] = self.feet_w;
+        let d = [l[0] - r[0], l[1] - r[1]];
+        let side = (xi[0] - rest[0]) * d[0] + (xi[1] - rest[1]) * d[1];
+        let len = d[0].hypot(d[1]).max(1e-9);
+        if side / len > 0.01 {
+            Leg::Left
+        } else if side / len < -0.01 {
+            Leg::Right
+        } else if left_share <= 0.5 {
+            Leg::Left
+        } else {
+            Leg::Right
+        }
+    }
+
+    /// Support polygon of the feet in `contact`, world frame. allocates: no, blocks: no.
+    fn support_polygon(&self, kin: &Kinematics, contact: [bool; 2]) -> ConvexPolygon {
+        let foot = |leg: Leg| FootPlacement {
+            ankle_xy_m: self.feet_w[leg as usize],
+            yaw_rad: kin.yaw[leg as usize],
+            sole_bounds_m: self.sole_bounds[leg as usize],
+        };
+        // Finite feet never exceed the capacity; the estimate is finite.
+        match contact {
+            [true, true] => ConvexPolygon::from_feet(&[foot(Leg::Left), foot(Leg::Right)]),
+            [true, false] => ConvexPolygon::from_feet(&[foot(Leg::Left)]),
+            _ => ConvexPolygon::from_feet(&[foot(Leg::Right)]),
+        }
+        .unwrap_or(ConvexPolygon::EMPTY)
+    }
+
+    /// CoM velocity from the joint velocities: the directional derivative of the odometry CoM
+    /// along `qd`, by a central difference. allocates: no, blocks: no.
+    fn jacobian_velocity(
+        &mut self,
+        q: &[f64],
+        qd: &[f64],
+        contact: [bool; 2],
+    ) -> Result<[f64; 2], TickError> {
         const H_S: f64 = 1e-4;
         let n = self.joint_count;
         let [plus, minus, _] = &mut self.scratch;
@@ -727,9 +1508,17 @@ impl BalanceController {
             plus[i] = q[i] + H_S * qd[i];
             minus[i] = q[i] - H_S * qd[i];
         }
-        let a = self.estimator.estimate(&plus[..n])?.com_m;
-        let b = self.estimator.estimate(&minus[..n])?.com_m;
+        let (plus, minus) = (self.scratch[0], self.scratch[1]);
+        let a = self.com_world(&self.kinematics(&plus[..n], contact), contact);
+        let b = self.com_world(&self.kinematics(&minus[..n], contact), contact);
         Ok([(a[0] - b[0]) / (2.0 * H_S), (a[1] - b[1]) / (2.0 * H_S)])
+    }
+}
+
+fn other(leg: Leg) -> Leg {
+    match leg {
+        Leg::Left => Leg::Right,
+        Leg::Right => Leg::Left,
     }
 }
 

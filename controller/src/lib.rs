@@ -1,9 +1,14 @@
 //! Keel's controller: a fixed-rate LIPM balance loop.
 
 pub mod balance;
+pub mod cart_table;
 pub mod estimator;
 pub mod kinematics;
 pub mod lipm;
 pub mod lqr;
+pub mod mpc;
+pub mod observer;
+pub mod robust;
 pub mod run;
+pub mod stepping;
 pub mod support;

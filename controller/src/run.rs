@@ -4,8 +4,18 @@
 //! Per tick it records wake-up latency and compute time and counts overruns. A joint state that
 //! stops arriving or reports stale joints makes the loop hold its last command and report, rather
 //! than act on old data; the hal's watchdog takes over if the controller itself goes silent.
+//!
+//! With `kind = "mpc"` a second thread solves the MPC (clarabel allocates in `solve()`, so it
+//! never runs on the tick thread). The tick thread hands it the current problem every
+//! `rate_hz / mpc.rate_hz` ticks and reads back the newest plan through two triple buffers
+//! (`triple_buffer`: wait-free, no allocation after creation, no lock). In real time the tick never
+//! waits for the solver: it tracks the newest plan that is not older than `mpc.max_plan_age_s`
+//! and falls back to the LQR otherwise (counted). In lockstep the loop, outside the tick, waits
+//! for the plan of the problem it just handed over, so that runs stay deterministic however fast
+//! the host is.
 
-use crate::balance::{BalanceController, BalanceParams};
+use crate::balance::{BalanceController, BalanceParams, ControllerKind};
+use crate::mpc::{Mpc, MpcInput, MpcPlan, MpcStatus};
 use ipc_types::ring::ShmRing;
 use ipc_types::robot::RobotConfig;
 use ipc_types::services as svc;
@@ -40,12 +50,130 @@ pub enum RunError {
     /// The telemetry ring.
     #[error(transparent)]
     Ring(#[from] ipc_types::ring::RingError),
+    /// The MPC cannot be built.
+    #[error("MPC: {0}")]
+    Mpc(#[from] crate::mpc::MpcError),
+    /// The MPC thread could not be started.
+    #[error("starting the MPC thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// A problem handed to the MPC thread.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MpcRequest {
+    /// Request number, from 1.
+    pub seq: u64,
+    /// The problem.
+    pub input: MpcInput,
+}
+
+/// A plan handed back, with the request it answers.
+#[derive(Debug, Clone, Copy)]
+pub struct MpcReply {
+    /// The request's `seq` (0: no plan yet).
+    pub seq: u64,
+    /// The plan.
+    pub plan: MpcPlan,
+    /// Wall time of the solve, ns.
+    pub wall_ns: u64,
+}
+
+impl Default for MpcReply {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            plan: MpcPlan::invalid(0.0, MpcStatus::Other),
+            wall_ns: 0,
+        }
+    }
+}
+
+/// The tick thread's ends of the MPC hand-off.
+pub struct MpcLink {
+    requests: triple_buffer::Input<MpcRequest>,
+    replies: triple_buffer::Output<MpcReply>,
+    decimation: u64,
+    next_seq: u64,
+    last_reply_seq: u64,
+}
+
+/// The MPC thread's ends of the hand-off.
+pub struct MpcWorker {
+    requests: triple_buffer::Output<MpcRequest>,
+    replies: triple_buffer::Input<MpcReply>,
+    mpc: Mpc,
+    last_seq: u64,
+}
+
+/// Builds the MPC (allocating) and the hand-off between the tick and the MPC thread.
+pub fn mpc_link(
+    robot: &RobotConfig,
+    params: &BalanceParams,
+) -> Result<(MpcLink, MpcWorker), crate::mpc::MpcError> {
+    let g = &robot.geometry;
+    let mpc = Mpc::new(&params.mpc, g.com_height_m, g.gravity_m_s2, g.mass_kg)?;
+    let (req_in, req_out) = triple_buffer::triple_buffer(&MpcRequest::default());
+    let (rep_in, rep_out) = triple_buffer::triple_buffer(&MpcReply::default());
+    let decimation = (params.rate_hz / params.mpc.rate_hz).round().max(1.0) as u64;
+    Ok((
+        MpcLink {
+            requests: req_in,
+            replies: rep_out,
+            decimation,
+            next_seq: 1,
+            last_reply_seq: 0,
+        },
+        MpcWorker {
+            requests: req_out,
+            replies: rep_in,
+            mpc,
+            last_seq: 0,
+        },
+    ))
+}
+
+impl MpcWorker {
+    /// Solves the newest request if it is new; returns whether it solved. Allocates (clarabel).
+    pub fn poll(&mut self) -> bool {
+        let req = *self.requests.read();
+        if req.seq == self.last_seq {
+            return false;
+        }
+        self.last_seq = req.seq;
+        let t0 = ipc_types::monotonic_ns();
+        let plan = self.mpc.solve(&req.input);
+        let wall_ns = ipc_types::monotonic_ns() - t0;
+        self.replies.write(MpcReply {
+            seq: req.seq,
+            plan,
+            wall_ns,
+        });
+        true
+    }
+
+    /// Runs until `stop` is set, polling every 100 µs (this thread may sleep; the tick never
+    /// waits for it in real time).
+    pub fn run(mut self, stop: &std::sync::atomic::AtomicBool) {
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) && !process::terminate_requested() {
+            if !self.poll() {
+                std::thread::sleep(std::time::Duration::from_micros(100));
+            }
+        }
+    }
+}
+
+impl MpcLink {
+    /// Whether every request handed over so far has been answered.
+    pub fn caught_up(&mut self) -> bool {
+        self.replies.read().seq + 1 >= self.next_seq
+    }
 }
 
 /// The per-tick part of the loop that does not touch IPC: freshness bookkeeping, the balance
-/// controller, and the command and telemetry samples. Kept separate so that a test can run
-/// it under a counting allocator.
+/// controller, the MPC hand-off, and the command and telemetry samples. Kept separate so that a
+/// test can run it under a counting allocator.
 pub struct Tick {
+    mpc: Option<MpcLink>,
     ctrl: BalanceController,
     joint_count: usize,
     stale_limit: u32,
@@ -68,6 +196,7 @@ impl Tick {
     ) -> Result<Self, crate::balance::BalanceError> {
         let n = robot.joints.len();
         Ok(Self {
+            mpc: None,
             ctrl: BalanceController::new(robot, params)?,
             joint_count: n,
             stale_limit: params.stale_ticks,
@@ -84,6 +213,16 @@ impl Tick {
             qd: [0.0; MAX_JOINTS],
             tau: [0.0; MAX_JOINTS],
         })
+    }
+
+    /// Attaches the tick thread's end of the MPC hand-off (with `kind = "mpc"`).
+    pub fn attach_mpc(&mut self, link: MpcLink) {
+        self.mpc = Some(link);
+    }
+
+    /// The MPC hand-off, if attached.
+    pub fn mpc_mut(&mut self) -> Option<&mut MpcLink> {
+        self.mpc.as_mut()
     }
 
     /// One tick on the newest joint state (if any arrived). Returns whether a command should be
@@ -117,17 +256,45 @@ impl Tick {
         self.telemetry.tick += 1;
         self.telemetry.state_seq = self.last_state_seq;
         if fresh {
-            match self.ctrl.tick(
+            let plan = match self.mpc.as_mut() {
+                Some(link) => {
+                    let reply = link.replies.read();
+                    if reply.seq != link.last_reply_seq {
+                        link.last_reply_seq = reply.seq;
+                        self.telemetry.mpc_solves += 1;
+                        if !reply.plan.valid {
+                            self.telemetry.mpc_failures += 1;
+                        }
+                        self.telemetry.mpc_status = reply.plan.status.as_u32() + 1;
+                        self.telemetry.mpc_solve_time_us = reply.wall_ns as f64 / 1e3;
+                        self.telemetry.mpc_iterations = reply.plan.iterations;
+                    }
+                    Some(&reply.plan)
+                }
+                None => None,
+            };
+            match self.ctrl.tick_with_plan(
                 &self.q[..n],
                 &self.qd[..n],
                 &self.tau[..n],
                 self.period_s,
+                plan,
                 &mut self.command.joints[..n],
             ) {
                 Ok(t) => {
                     self.started = true;
                     t.write_to(&mut self.telemetry);
+                    self.telemetry.mpc_fallback_ticks += u64::from(t.plan_fallback);
                     self.telemetry.mode = ControllerMode::Balancing as u32;
+                    if let Some(link) = self.mpc.as_mut()
+                        && self.telemetry.tick.is_multiple_of(link.decimation)
+                    {
+                        link.requests.write(MpcRequest {
+                            seq: link.next_seq,
+                            input: *self.ctrl.mpc_input(),
+                        });
+                        link.next_seq += 1;
+                    }
                 }
                 Err(_) => {
                     // The state makes no sense to the model (non-finite, out of reach, fallen):
@@ -182,6 +349,23 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
     )?;
 
     let mut tick = Tick::new(robot, &params)?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut worker_thread = None;
+    if params.kind == ControllerKind::Mpc {
+        let (link, worker) = mpc_link(robot, &params)?;
+        tick.attach_mpc(link);
+        let stop = stop.clone();
+        let rt = params.mpc.realtime.clone();
+        worker_thread = Some(
+            std::thread::Builder::new()
+                .name("keel-mpc".into())
+                .spawn(move || {
+                    let _rt = process::apply_realtime("keel-controller mpc", &rt);
+                    worker.run(&stop);
+                })
+                .map_err(RunError::Thread)?,
+        );
+    }
     let _rt = process::apply_realtime("keel-controller", &params.realtime);
     let period = (1e9 / params.rate_hz).round() as u64;
     let mut deadline = ipc_types::monotonic_ns() + period;
@@ -216,6 +400,16 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
             break;
         }
         let publish = tick.step(Some(&state));
+        if opts.clock == Clock::Lockstep
+            && let Some(link) = tick.mpc_mut()
+        {
+            // Deterministic lockstep: the plan of the problem just handed over is in before
+            // the next tick (bounded, so a wedged solver degrades to the counted fallback).
+            let give_up = ipc_types::monotonic_ns() + 200_000_000;
+            while !link.caught_up() && ipc_types::monotonic_ns() < give_up {
+                std::thread::yield_now();
+            }
+        }
         if publish {
             seq += 1;
             commands.write(*tick.command(seq, ipc_types::monotonic_ns()));
@@ -243,6 +437,10 @@ pub fn run(robot: &RobotConfig, opts: &RunOptions) -> Result<(), RunError> {
         telemetry.push(t);
     }
     tracing::info!("controller: termination requested, stopping");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(h) = worker_thread {
+        let _ = h.join();
+    }
     Ok(())
 }
 

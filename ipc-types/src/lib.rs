@@ -262,6 +262,28 @@ pub struct ControllerTelemetry {
     pub zmp_margin_m: f64,
     /// [`ControllerMode`] as u32.
     pub mode: u32,
+    /// Support phase: 0 double support, 1 weight shift, 2 capture step, 3 foot lift.
+    pub phase: u32,
+    /// Signed distance of the capture point to the support polygon, m (positive inside).
+    pub capture_point_margin_m: f64,
+    /// The point balance returns the CoM to, m (same frame as `com_m`).
+    pub rest_m: [f64; 2],
+    /// Disturbance-observer estimate of the external horizontal force, N.
+    pub observer_force_n: [f64; 2],
+    /// Capture steps completed since start.
+    pub steps_taken: u32,
+    /// Status of the last MPC solve (0 none yet, else `MpcStatus` + 1; 1 = solved).
+    pub mpc_status: u32,
+    /// MPC solves since start.
+    pub mpc_solves: u64,
+    /// MPC solves that did not return a usable plan (status other than solved), since start.
+    pub mpc_failures: u64,
+    /// Ticks that wanted an MPC plan but had none usable (fell back to LQR), since start.
+    pub mpc_fallback_ticks: u64,
+    /// Wall time of the last MPC solve, µs.
+    pub mpc_solve_time_us: f64,
+    /// Interior-point iterations of the last MPC solve.
+    pub mpc_iterations: u32,
     /// Reserved, zero.
     pub reserved: u32,
 }

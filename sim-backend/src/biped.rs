@@ -11,9 +11,11 @@
 //! 5. integrates the swing-leg joints with the servo model ([`crate::servo`]),
 //! 6. checks for a fall, updates stance joint angles, and lets feet lift off or land.
 //!
-//! A foot leaves contact when its load share is below `lift_off_load_share` and the FK of its
-//! commanded joint positions puts its sole more than `lift_off_height_m` above the ground (or when
-//! the CoM moved beyond its leg's reach). A swing foot lands, flat, where its sole comes back down
+//! A foot leaves contact when the FK of its commanded joint positions puts its sole more than
+//! `lift_off_height_m` above the ground while the other foot is in contact: a leg the controller
+//! retracts stops pushing on the ground and its share of the weight moves to the other leg (the
+//! LIPM keeps the CoM height, so the body does not sag). A foot also leaves contact when the CoM
+//! moved beyond its leg's reach. A swing foot lands, flat, where its sole comes back down
 //! to the ground after having risen above it. The robot has fallen when no foot is in contact, the
 //! CoM is beyond the reach of every stance leg, or it leans more than `fall_lean_deg` from the
 //! centre of its stance ankles; from then on the body and joints freeze while the drivers keep
@@ -42,10 +44,8 @@ pub struct PlantParams {
     pub fall_lean_deg: f64,
     /// Initial horizontal CoM offset from the midpoint of the ankles, world x, y, m (default 0).
     pub initial_com_offset_m: [f64; 2],
-    /// A foot carrying less than this share of the weight may lift off, 0..0.5 (default 0.05).
-    pub lift_off_load_share: f64,
-    /// A foot below that share lifts off once its commanded sole is higher than this above the
-    /// ground, m (default 0.01).
+    /// A foot lifts off once its commanded sole is higher than this above the ground while the
+    /// other foot is in contact, m (default 0.01).
     pub lift_off_height_m: f64,
 }
 
@@ -56,7 +56,6 @@ impl Default for PlantParams {
             limp_timeout_s: DEFAULT_LIMP_TIMEOUT_S,
             fall_lean_deg: 30.0,
             initial_com_offset_m: [0.0, 0.0],
-            lift_off_load_share: 0.05,
             lift_off_height_m: 0.01,
         }
     }
@@ -103,12 +102,6 @@ impl PlantParams {
             return Err(bad(
                 "initial_com_offset_m",
                 "must be two finite numbers [x, y] in m".to_string(),
-            ));
-        }
-        if !(self.lift_off_load_share >= 0.0 && self.lift_off_load_share < 0.5) {
-            return Err(bad(
-                "lift_off_load_share",
-                format!("must lie in [0, 0.5), got {}", self.lift_off_load_share),
             ));
         }
         if !(self.lift_off_height_m.is_finite() && self.lift_off_height_m >= 0.0) {
@@ -374,7 +367,6 @@ impl BipedModel {
             );
         }
         self.update_contact_forces();
-        let load_share = self.feet.map(|f| f.normal_n / self.weight_n);
 
         self.com = self.lipm.advance_exact(&self.com, self.cop_m, f_ext_n, h);
         for j in self
@@ -401,7 +393,8 @@ impl BipedModel {
                 if self.update_stance_leg(leg).is_err() {
                     // Beyond this leg's reach (but not every leg's): the leg drags its foot up.
                     self.lift_off(leg);
-                } else if load_share[i] < self.params.lift_off_load_share
+                } else if in_contact[1 - i]
+                    && self.feet[1 - i].in_contact
                     && self.sole_height_m(&self.commanded_angles(leg), leg)
                         > self.params.lift_off_height_m
                 {
@@ -1003,22 +996,43 @@ mod tests {
     }
 
     #[test]
-    fn loaded_foot_stays_down_even_when_commanded_up() {
+    fn loaded_foot_commanded_up_lifts_and_the_other_foot_takes_the_weight() {
         let r = robot();
         let mut m = model([0.0, 0.0]);
+        // Just below the lift-off height: stays down with half the weight.
+        let low = leg_target(&r.geometry, Leg::Right, [0.0, 0.0], 0.0, 0.009);
+        command_leg(&mut m, &r, Leg::Right, &low);
+        m.step(DT, [0.0; 2]).unwrap();
+        assert!(m.truth().feet[1].in_contact);
         let up = leg_target(&r.geometry, Leg::Right, [0.0, 0.0], 0.0, 0.05);
-        for _ in 0..100 {
-            command_leg(&mut m, &r, Leg::Right, &up);
-            m.step(DT, [0.0; 2]).unwrap();
-            assert!(m.truth().feet[1].in_contact, "half the weight on it");
-        }
-        // Once the CoM stands over the other ankle, the same command lifts it.
-        let mut m = model([0.0, r.geometry.hip_width_m / 2.0 - 0.005]);
         command_leg(&mut m, &r, Leg::Right, &up);
         m.step(DT, [0.0; 2]).unwrap();
+        let t = m.truth();
+        assert!(!t.feet[1].in_contact, "retracted leg leaves the ground");
+        m.step(DT, [0.0; 2]).unwrap();
+        let t = m.truth();
         assert!(
-            !m.truth().feet[1].in_contact,
-            "2.5 % of the weight: below the 5 % threshold"
+            (t.feet[0].normal_force_n - 70.0 * 9.81).abs() < 1e-6,
+            "the left foot carries the whole weight: {t:?}"
+        );
+        // With the CoM between the feet and the CoP at the left ankle, the body now falls
+        // towards the lifted side, as the LIPM says: c̈_y = ω²(c_y − p_y) < 0.
+        assert!(t.com_vel_m_s[1] < 0.0, "{t:?}");
+        // The last foot on the ground never lifts, whatever it is told.
+        let mut m = model([0.0, 0.0]);
+        command_leg(&mut m, &r, Leg::Right, &up);
+        command_leg(
+            &mut m,
+            &r,
+            Leg::Left,
+            &leg_target(&r.geometry, Leg::Left, [0.0, 0.0], 0.0, 0.05),
+        );
+        m.step(DT, [0.0; 2]).unwrap();
+        let t = m.truth();
+        assert_eq!(
+            u32::from(t.feet[0].in_contact) + u32::from(t.feet[1].in_contact),
+            1,
+            "{t:?}"
         );
     }
 
@@ -1082,12 +1096,8 @@ mod tests {
             (0.0005, 0.025, 30.0)
         );
         assert_eq!(
-            (
-                d.initial_com_offset_m,
-                d.lift_off_load_share,
-                d.lift_off_height_m
-            ),
-            ([0.0, 0.0], 0.05, 0.01)
+            (d.initial_com_offset_m, d.lift_off_height_m),
+            ([0.0, 0.0], 0.01)
         );
 
         let mut bad = r.clone();

@@ -65,6 +65,10 @@ struct PushSpec {
 struct ScenarioSpec {
     #[serde(default)]
     push: Vec<PushSpec>,
+    /// Overrides for the robot's `[controller]` section (e.g. a scripted foot lift); the plant
+    /// ignores them, `keel sim` merges them into the config it hands the controller.
+    #[serde(default)]
+    controller: Option<toml::Table>,
 }
 
 /// One validated push: its window and parameters.
@@ -97,6 +101,7 @@ impl Push {
 pub struct Scenario {
     pushes: Vec<Push>,
     noise_period_s: f64,
+    controller: Option<toml::Table>,
 }
 
 impl Scenario {
@@ -105,6 +110,7 @@ impl Scenario {
         Self {
             pushes: Vec::new(),
             noise_period_s: 1e-3,
+            controller: None,
         }
     }
 
@@ -141,7 +147,14 @@ impl Scenario {
         Ok(Self {
             pushes,
             noise_period_s,
+            controller: spec.controller,
         })
+    }
+
+    /// The scenario's `[controller]` overrides, if any (validated by the controller's own
+    /// parser once merged into the robot config).
+    pub fn controller_overrides(&self) -> Option<&toml::Table> {
+        self.controller.as_ref()
     }
 
     /// The pushes, in file order: each one's window (`start_s`, `end_s`) and force.

@@ -113,6 +113,18 @@ fn nominal(robot: &RobotConfig, j: &ipc_types::robot::Joint) -> f64 {
 
 #[test]
 fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
+    ten_thousand_ticks(false);
+}
+
+/// With `kind = "mpc"` the MPC thread solves (and allocates: clarabel) beside the tick thread,
+/// which reads its plans; a scripted foot lift walks the tick through the weight shift, the
+/// swing and the touchdown. The tick thread still allocates nothing.
+#[test]
+fn controller_tick_with_the_mpc_thread_and_a_foot_lift_allocates_nothing() {
+    ten_thousand_ticks(true);
+}
+
+fn ten_thousand_ticks(mpc: bool) {
     let instance = keel_tests::unique_instance("alloc");
     let robot = RobotConfig::reference().with_interfaces(|b| format!("shm:{}", b.interface));
     let stop = Arc::new(AtomicBool::new(false));
@@ -135,8 +147,26 @@ fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
     let mut hal = Hal::new(&robot, &cfg, BusSet::new(buses)).unwrap();
     hal.start(50_000_000, 20, &robot).unwrap();
     // controller side
-    let params = keel_controller::balance::BalanceParams::from_robot(&robot).unwrap();
+    let mut params = keel_controller::balance::BalanceParams::from_robot(&robot).unwrap();
+    let mut worker = None;
+    if mpc {
+        params.kind = keel_controller::balance::ControllerKind::Mpc;
+        params.foot_lift = Some(keel_controller::balance::FootLift {
+            leg: ipc_types::robot::Leg::Left,
+            at_s: 0.5,
+            hold_s: 0.5,
+            height_m: 0.05,
+            com_inset_m: 0.02,
+        });
+    }
     let mut tick = keel_controller::run::Tick::new(&robot, &params).unwrap();
+    if mpc {
+        let (link, w) = keel_controller::run::mpc_link(&robot, &params).unwrap();
+        tick.attach_mpc(link);
+        let s = stop.clone();
+        worker = Some(std::thread::spawn(move || w.run(&s)));
+    }
+    let mut phases_seen = [false; 4];
 
     let node = svc::node(&instance).unwrap();
     let cmd_pub = svc::BoardWriter::<JointCommandSample>::open(&node, svc::JOINT_COMMAND).unwrap();
@@ -169,7 +199,9 @@ fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
             cmd_pub.write(*tick.command(*seq, ipc_types::monotonic_ns()));
             let _ = cmd_notify.notify();
         }
-        tel_pub.push(tick.telemetry_mut());
+        let t = tick.telemetry_mut();
+        phases_seen[(t.phase as usize).min(3)] = true;
+        tel_pub.push(t);
         state
     };
     // Warm-up: connections between ports are established on first use.
@@ -185,6 +217,9 @@ fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
     });
     stop.store(true, Ordering::SeqCst);
     responder.join().unwrap();
+    if let Some(w) = worker {
+        w.join().unwrap();
+    }
     ipc_types::ring::remove_rings(&instance);
     let last = last.unwrap();
     // The loop really ran: every joint answered, commands flowed, and the controller balanced.
@@ -199,5 +234,12 @@ fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
         ipc_types::ControllerMode::from_u32(tick.telemetry_mut().mode),
         ipc_types::ControllerMode::Balancing
     );
+    if mpc {
+        let t = tick.telemetry_mut();
+        assert!(t.mpc_solves > 500, "the MPC thread answered: {t:?}");
+        // These drivers report the standing posture whatever they are told, so the shift
+        // times out into the lift, whose foot "lands" at once; each phase ran.
+        assert_eq!(phases_seen, [true, true, false, true], "{t:?}");
+    }
     assert_eq!(n, 0, "{n} allocations in 10 000 hal + controller ticks");
 }

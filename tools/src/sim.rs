@@ -65,6 +65,37 @@ pub struct SimArgs {
     /// Extra wall-clock seconds allowed beyond the simulated duration (lockstep on slow hosts).
     #[arg(long, default_value_t = 600.0)]
     pub timeout: f64,
+    /// Balance law (sets `controller.kind`): `lqr` or `mpc`; the config's when absent.
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerChoice>,
+    /// Override a controller setting, `controller.<path>=<TOML value>` (repeatable), e.g.
+    /// `--set controller.stepping.enabled=false`; applied after the scenario's `[controller]`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Write one CSV line per controller tick (telemetry beside the plant's truth) to this file.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+    /// Print nothing (for tools that call this as a library).
+    #[arg(skip)]
+    pub quiet: bool,
+}
+
+/// `--controller` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ControllerChoice {
+    /// LQR about the rest point.
+    Lqr,
+    /// MPC on clarabel, tracked by the LQR.
+    Mpc,
+}
+
+impl ControllerChoice {
+    fn name(self) -> &'static str {
+        match self {
+            ControllerChoice::Lqr => "lqr",
+            ControllerChoice::Mpc => "mpc",
+        }
+    }
 }
 
 /// The JSON report.
@@ -117,6 +148,35 @@ pub struct SimReport {
     pub truth_samples: u64,
     /// Telemetry and truth samples the monitor missed (it fell a whole ring behind).
     pub monitor_lost_samples: u64,
+    /// Balance law the controller ran: "lqr" or "mpc".
+    pub controller: String,
+    /// The controller ended the run in Fault (stopped commanding for 0.2 s of simulated time):
+    /// it could not make sense of the robot's state. Counts as a failure like a fall.
+    pub controller_fault: bool,
+    /// Capture steps the controller completed.
+    pub steps_taken: u32,
+    /// Feet that left the ground (plant truth).
+    pub lift_offs: u32,
+    /// Feet that landed (plant truth).
+    pub touchdowns: u32,
+    /// Time of the last touchdown, s.
+    pub last_touchdown_s: Option<f64>,
+    /// Largest CoM distance from rest from 1 s after the last touchdown to the end, m.
+    pub com_error_after_touchdown_m: Option<f64>,
+    /// Observer force estimate averaged over the last 0.5 s, N.
+    pub observer_force_n: [f64; 2],
+    /// MPC solves seen by the tick thread.
+    pub mpc_solves: u64,
+    /// MPC solves that returned no usable plan.
+    pub mpc_failures: u64,
+    /// Ticks that fell back to the LQR for want of a usable plan.
+    pub mpc_fallback_ticks: u64,
+    /// MPC solves per simulated second, Hz.
+    pub mpc_rate_hz: f64,
+    /// Wall time per MPC solve, µs.
+    pub mpc_solve_us: Percentiles,
+    /// Status code of the last MPC solve (telemetry `mpc_status`).
+    pub mpc_last_status: u32,
 }
 
 struct Daemons {
@@ -323,7 +383,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         .as_ref()
         .map(|p| p.display().to_string())
         .unwrap_or("<embedded reference robot>".into());
-    let robot = RobotConfig::from_toml(&robot_text, &origin)?;
+    RobotConfig::from_toml(&robot_text, &origin)?; // the file itself must be valid
     let scenario_text = match &args.scenario {
         Some(p) => {
             Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
@@ -354,6 +414,16 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         None => std::env::temp_dir().join(format!("keel-{instance}")),
     };
     std::fs::create_dir_all(&run_dir)?;
+    let overrides = match &scenario_text {
+        Some(t) => keel_plant::disturbance::Scenario::from_toml(t, &scenario_origin, 1e-3)?
+            .controller_overrides()
+            .cloned(),
+        None => None,
+    };
+    let robot_text =
+        apply_controller_overrides(&robot_text, overrides.as_ref(), args.controller, &args.set)?;
+    let robot = RobotConfig::from_toml(&robot_text, &origin)?;
+    let controller_params = keel_controller::balance::BalanceParams::from_robot(&robot)?;
     let (effective, bus_name, bus_line) = choose_bus(&robot_text, &robot, args.bus)?;
     let config_path = run_dir.join("robot.toml");
     std::fs::write(&config_path, &effective)?;
@@ -378,8 +448,17 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     }
 
     let dir = daemon_dir()?;
-    eprintln!("{bus_line}");
-    if demo {
+    if !args.quiet {
+        eprintln!("{bus_line}");
+        eprintln!(
+            "controller: {}, stepping {}, observer {}, sliding mode {}",
+            controller_params.kind.name(),
+            on_off(controller_params.stepping.enabled),
+            on_off(controller_params.observer.enabled),
+            on_off(controller_params.robust.enabled)
+        );
+    }
+    if demo && !args.quiet {
         eprintln!(
             "demo: standing, a 50 N push forward at 3 s and sideways at 8 s, {DEMO_DURATION_S} s (Ctrl-C stops)"
         );
@@ -423,7 +502,29 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let (mut n_tel, mut n_truth) = (0u64, 0u64);
     let wall_limit = Duration::from_secs_f64(duration + args.timeout);
     let mut last_status = Instant::now();
-    let interactive = !args.json;
+    let interactive = !args.json && !args.quiet;
+    let mut contact_prev: Option<[u8; 2]> = None;
+    let mut fault_since: Option<f64> = None;
+    let (mut lift_offs, mut touchdowns) = (0u32, 0u32);
+    let mut last_touchdown: Option<f64> = None;
+    let mut mpc_us = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
+    let mut last_solves = 0u64;
+    let mut force_tail: Vec<(f64, [f64; 2])> = Vec::new();
+    let mut trace = match &args.trace {
+        Some(p) => {
+            let mut f = std::io::BufWriter::new(
+                std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+            );
+            writeln!(
+                f,
+                "t_s,com_x,com_y,left_contact,right_contact,left_ankle_x,left_ankle_y,right_ankle_x,right_ankle_y,cop_x,cop_y,\
+                 tel_com_x,tel_com_y,tel_vel_x,tel_vel_y,rest_x,rest_y,zmp_des_x,zmp_des_y,zmp_est_x,zmp_est_y,xi_x,xi_y,\
+                 xi_margin,force_x,force_y,phase,steps,mode"
+            )?;
+            Some(f)
+        }
+        None => None,
+    };
     let mut failure: Option<String> = None;
     let geometry = robot.geometry.clone();
 
@@ -438,6 +539,19 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
                 Pop::Empty => break,
             };
             n_truth += 1;
+            let contact = [t.feet[0].in_contact, t.feet[1].in_contact];
+            if let Some(prev) = contact_prev {
+                for i in 0..2 {
+                    if prev[i] != 0 && contact[i] == 0 {
+                        lift_offs += 1;
+                    }
+                    if prev[i] == 0 && contact[i] != 0 {
+                        touchdowns += 1;
+                        last_touchdown = Some(t.sim_time_s);
+                    }
+                }
+            }
+            contact_prev = Some(contact);
             points.push(TruthPoint {
                 t: t.sim_time_s,
                 com: [t.com_m[0], t.com_m[1]],
@@ -460,11 +574,68 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
                 let _ = wake.record(t.wakeup_latency_ns.max(1));
                 let _ = compute.record(t.compute_ns.max(1));
             }
+            if let (Some(f), Some(tr)) = (trace.as_mut(), last_truth) {
+                let ft = |i: usize| tr.feet[i];
+                writeln!(
+                    f,
+                    "{:.4},{:.5},{:.5},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.2},{:.2},{},{},{}",
+                    tr.sim_time_s,
+                    tr.com_m[0],
+                    tr.com_m[1],
+                    ft(0).in_contact,
+                    ft(1).in_contact,
+                    ft(0).ankle_m[0],
+                    ft(0).ankle_m[1],
+                    ft(1).ankle_m[0],
+                    ft(1).ankle_m[1],
+                    tr.cop_m[0],
+                    tr.cop_m[1],
+                    t.com_m[0],
+                    t.com_m[1],
+                    t.com_vel_m_s[0],
+                    t.com_vel_m_s[1],
+                    t.rest_m[0],
+                    t.rest_m[1],
+                    t.zmp_desired_m[0],
+                    t.zmp_desired_m[1],
+                    t.zmp_estimated_m[0],
+                    t.zmp_estimated_m[1],
+                    t.capture_point_m[0],
+                    t.capture_point_m[1],
+                    t.capture_point_margin_m,
+                    t.observer_force_n[0],
+                    t.observer_force_n[1],
+                    t.phase,
+                    t.steps_taken,
+                    t.mode
+                )?;
+            }
+            if t.mpc_solves != last_solves {
+                last_solves = t.mpc_solves;
+                let _ = mpc_us.record((t.mpc_solve_time_us * 1e3).max(1.0) as u64);
+            }
+            let sim_now = last_truth.map(|t| t.sim_time_s).unwrap_or(0.0);
+            force_tail.push((sim_now, t.observer_force_n));
+            if force_tail.len() > 4096 {
+                force_tail.drain(..2048);
+            }
             last_tel = Some(t);
         }
         let sim_t = last_truth.map(|t| t.sim_time_s).unwrap_or(0.0);
         if sim_t >= duration - 1e-9 {
             break;
+        }
+        // A controller in Fault stops commanding and the hal damps; in lockstep the loop then
+        // advances only at the hal's timeout. A fault that lasts decides the run too.
+        if let (Some(te), Some(tr)) = (last_tel, last_truth) {
+            if te.mode == ipc_types::ControllerMode::Fault as u32 {
+                let since = *fault_since.get_or_insert(tr.sim_time_s);
+                if tr.sim_time_s >= since + 0.2 {
+                    break;
+                }
+            } else {
+                fault_since = None;
+            }
         }
         // A fall decides the run; the controller then goes quiet (Fault) and the hal damps,
         // which in lockstep advances only at the hal's timeout. Half a second more is enough.
@@ -532,6 +703,27 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     }
     let truth = last_truth.context("the plant published no ground truth")?;
     let tel = last_tel.unwrap_or_default();
+    let tail: Vec<[f64; 2]> = force_tail
+        .iter()
+        .filter(|(t, _)| *t >= truth.sim_time_s - 0.5)
+        .map(|(_, f)| *f)
+        .collect();
+    let observer_force_n = if tail.is_empty() {
+        [0.0; 2]
+    } else {
+        let n = tail.len() as f64;
+        [
+            tail.iter().map(|f| f[0]).sum::<f64>() / n,
+            tail.iter().map(|f| f[1]).sum::<f64>() / n,
+        ]
+    };
+    let com_error_after_touchdown_m = last_touchdown.map(|td| {
+        points
+            .iter()
+            .filter(|p| p.t >= td + 1.0)
+            .map(|p| (p.com[0] - p.rest[0]).hypot(p.com[1] - p.rest[1]))
+            .fold(0.0, f64::max)
+    });
     let counters = last_state.counters;
     let rep = SimReport {
         fell: truth.fell != 0,
@@ -561,13 +753,99 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         telemetry_samples: n_tel,
         truth_samples: n_truth,
         monitor_lost_samples: lost_tel + lost_truth,
+        controller: controller_params.kind.name().to_string(),
+        controller_fault: fault_since.is_some(),
+        steps_taken: tel.steps_taken,
+        lift_offs,
+        touchdowns,
+        last_touchdown_s: last_touchdown,
+        com_error_after_touchdown_m,
+        observer_force_n,
+        mpc_solves: tel.mpc_solves,
+        mpc_failures: tel.mpc_failures,
+        mpc_fallback_ticks: tel.mpc_fallback_ticks,
+        mpc_rate_hz: if truth.sim_time_s > 0.0 {
+            tel.mpc_solves as f64 / truth.sim_time_s
+        } else {
+            0.0
+        },
+        mpc_solve_us: Percentiles::from_ns(&mpc_us),
+        mpc_last_status: tel.mpc_status,
     };
-    if args.json {
+    if args.quiet {
+    } else if args.json {
         println!("{}", serde_json::to_string(&rep)?);
     } else {
         print_summary(&rep);
     }
     Ok(rep)
+}
+
+fn on_off(b: bool) -> &'static str {
+    if b { "on" } else { "off" }
+}
+
+/// Merges the scenario's `[controller]` table, `--controller` and the `--set` overrides into
+/// the robot config text (in that order). Values parse as TOML (`false`, `0.5`, `"mpc"`);
+/// anything else is taken as a string.
+pub fn apply_controller_overrides(
+    robot_text: &str,
+    scenario: Option<&toml::Table>,
+    kind: Option<ControllerChoice>,
+    sets: &[String],
+) -> anyhow::Result<String> {
+    if scenario.is_none() && kind.is_none() && sets.is_empty() {
+        return Ok(robot_text.to_string());
+    }
+    let mut table: toml::Table =
+        toml::from_str(robot_text).context("re-reading the robot config")?;
+    fn merge(dst: &mut toml::Table, src: &toml::Table) {
+        for (k, v) in src {
+            match (dst.get_mut(k), v) {
+                (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s),
+                _ => {
+                    dst.insert(k.clone(), v.clone());
+                }
+            }
+        }
+    }
+    let controller = table
+        .entry("controller")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    let Some(controller) = controller.as_table_mut() else {
+        bail!("the robot config's `controller` is not a table");
+    };
+    if let Some(s) = scenario {
+        merge(controller, s);
+    }
+    if let Some(k) = kind {
+        controller.insert("kind".into(), toml::Value::String(k.name().into()));
+    }
+    for set in sets {
+        let Some((key, value)) = set.split_once('=') else {
+            bail!("--set {set}: expected controller.<path>=<value>");
+        };
+        let Some(path) = key.trim().strip_prefix("controller.") else {
+            bail!("--set {set}: only controller.<path> settings can be overridden");
+        };
+        let value = value.trim();
+        let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        let parts: Vec<&str> = path.split('.').collect();
+        let mut t: &mut toml::Table = controller;
+        for p in &parts[..parts.len() - 1] {
+            let e = t
+                .entry(p.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            t = e
+                .as_table_mut()
+                .with_context(|| format!("--set {set}: `{p}` is not a table"))?;
+        }
+        t.insert(parts[parts.len() - 1].to_string(), parsed);
+    }
+    Ok(toml::to_string(&table)?)
 }
 
 fn print_summary(r: &SimReport) {
@@ -578,6 +856,7 @@ fn print_summary(r: &SimReport) {
     );
     match r.fell_at_s {
         Some(at) => println!("  FELL at {at:.2} s"),
+        None if r.controller_fault => println!("  CONTROLLER FAULT: it stopped commanding"),
         None => println!("  stood: no fall"),
     }
     println!(
@@ -610,6 +889,22 @@ fn print_summary(r: &SimReport) {
         r.compute_us.p99,
         r.compute_us.max
     );
+    println!(
+        "  balance: {} controller, {} capture steps, {} touchdowns, observer force {:+.1} {:+.1} N",
+        r.controller, r.steps_taken, r.touchdowns, r.observer_force_n[0], r.observer_force_n[1]
+    );
+    if r.mpc_solves > 0 {
+        println!(
+            "  mpc: {} solves ({:.0} Hz), {} failed, {} fallback ticks; solve p50/p99/max {:.0}/{:.0}/{:.0} µs",
+            r.mpc_solves,
+            r.mpc_rate_hz,
+            r.mpc_failures,
+            r.mpc_fallback_ticks,
+            r.mpc_solve_us.p50,
+            r.mpc_solve_us.p99,
+            r.mpc_solve_us.max
+        );
+    }
     println!(
         "  hal: {} frames tx, {} rx, {} malformed, {} unknown, {} stale replies, {} watchdog trips",
         r.frames_tx,

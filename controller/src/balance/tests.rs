@@ -4,6 +4,8 @@
 
 use super::*;
 use crate::kinematics::LegGeometry;
+use crate::observer::ObserverParams;
+use crate::stepping::SteppingParams;
 use ipc_types::robot::RobotConfig;
 
 const DT: f64 = 0.001;
@@ -127,6 +129,8 @@ struct Run {
     overshoot_m: f64,
     /// Largest |c − rest| (both axes) from 2 s after the push began, m.
     late_error_m: f64,
+    /// |c − rest| (both axes) at the end of the push, m.
+    end_error_m: f64,
     /// Smallest distance of any foot's CoP to its sole edge, m (negative: outside).
     min_sole_margin_m: f64,
     /// Largest |estimated ZMP − CoP the plant produced on the previous period|, m.
@@ -149,6 +153,7 @@ fn push_run(params: &BalanceParams, axis: usize, force_n: f64, duration_s: f64) 
         peak_m: 0.0,
         overshoot_m: 0.0,
         late_error_m: 0.0,
+        end_error_m: 0.0,
         min_sole_margin_m: f64::INFINITY,
         zmp_estimate_error_m: 0.0,
         min_zmp_margin_m: f64::INFINITY,
@@ -185,6 +190,9 @@ fn push_run(params: &BalanceParams, axis: usize, force_n: f64, duration_s: f64) 
         let e = [plant.c[0] - rest[0], plant.c[1] - rest[1]];
         run.peak_m = run.peak_m.max(e[axis].abs());
         run.overshoot_m = run.overshoot_m.max(-sign * e[axis]);
+        if (t + DT - (push_at + duration_s)).abs() < DT / 2.0 {
+            run.end_error_m = e[0].hypot(e[1]);
+        }
         if t + DT >= push_at + 2.0 {
             run.late_error_m = run.late_error_m.max(e[0].hypot(e[1]));
         }
@@ -238,20 +246,37 @@ fn recovers_with_the_joint_velocity_source_too() {
 }
 
 #[test]
-fn holds_a_steady_20_n_push_within_3_cm() {
+fn holds_a_steady_20_n_push_within_3_cm_and_the_observer_removes_the_offset() {
     // The seed checklist: 20 N for 2 s, steady-state error < 3 cm. Measure at the push's end.
+    let without = BalanceParams {
+        observer: ObserverParams {
+            enabled: false,
+            ..ObserverParams::default()
+        },
+        ..BalanceParams::default()
+    };
     for axis in [0, 1] {
-        let r = push_run(&BalanceParams::default(), axis, 20.0, 2.0);
+        let r = push_run(&without, axis, 20.0, 2.0);
         assert!(r.peak_m < 0.03, "axis {axis}: {r:?}");
         // Statics: the CoP must lead the CoM by F/(m·ω²) = 2.3 cm; the LQR's position gain
         // shares that between CoM error and CoP offset, so the error is well above zero.
-        assert!(r.peak_m > 0.003, "axis {axis}: {r:?}");
+        assert!(r.end_error_m > 0.003, "axis {axis}: {r:?}");
+        // The observer's force estimate shifts the reference ZMP by exactly that lead.
+        let r = push_run(&BalanceParams::default(), axis, 20.0, 2.0);
+        assert!(r.end_error_m < 0.001, "axis {axis}: {r:?}");
     }
 }
 
 #[test]
 fn commanded_cop_stays_inside_both_soles_less_the_margin_under_a_saturating_push() {
-    let params = BalanceParams::default();
+    // This plant cannot lift a foot: the ankles alone, no stepping.
+    let params = BalanceParams {
+        stepping: SteppingParams {
+            enabled: false,
+            ..SteppingParams::default()
+        },
+        ..BalanceParams::default()
+    };
     for (axis, f) in [(0, 150.0), (0, -120.0), (1, 120.0)] {
         let r = push_run(&params, axis, f, 0.1);
         assert!(
@@ -624,6 +649,7 @@ fn telemetry_fills_the_wire_fields() {
         capture_point_margin_m: 12.0,
         load_left: 0.5,
         cop_saturated: true,
+        ..Default::default()
     };
     let mut w = ControllerTelemetry {
         tick: 42,
@@ -675,7 +701,7 @@ fn params_default_to_the_documented_values() {
     );
     assert_eq!(
         (p.q_position, p.q_velocity, p.r_zmp, p.velocity_cutoff_hz),
-        (100.0, 1.0, 10.0, 15.0)
+        (15.0, 1.0, 10.0, 15.0)
     );
     assert_eq!(p.velocity_source, VelocitySource::Filter);
     assert_eq!(
@@ -834,7 +860,7 @@ fn controller_gain_is_the_lqr_of_the_exact_lipm_and_stabilises_it() {
     let lqr = dlqr(
         &lipm.a,
         &lipm.b,
-        &Matrix2::new(100.0, 0.0, 0.0, 1.0),
+        &Matrix2::new(15.0, 0.0, 0.0, 1.0),
         &Matrix1::new(10.0),
     )
     .unwrap();

@@ -1,0 +1,346 @@
+//! `keel push-sweep`: for each of `--directions` push directions, the largest impulse (a constant
+//! force over `--push-duration`) the standing robot survives, found by bisection over lockstep
+//! `keel sim` runs, printed beside two analytic limits of the LIPM along that direction:
+//!
+//! - **ankle**: the capture point reaches the support polygon's edge `e` at the end of the push
+//!   with the CoP held at that edge from the start: `J = m·ω²·e·E/(E − 1)·T`, `E = e^{ωT}`
+//!   ([`keel_controller::stepping::ankle_limit_impulse`]);
+//! - **one step**: the step starts when the push ends, the CoP held at the polygon edge, and
+//!   lands `stepping.swing_time_s` later with its ankle `stepping.max_reach_m` beyond the swing
+//!   hip's ground projection at touchdown (the CoM position then from the LIPM, the hip offset
+//!   along the direction); the capture point at touchdown must lie within that foot's sole.
+//!   The largest such impulse is found by bisection on this closed-form condition.
+//!
+//! Both are idealisations (one axis, the CoP anywhere on the polygon's edge, instantaneous
+//! load transfer); the sweep's survivable impulse is what the whole stack achieves.
+
+use crate::sim::{self, BusChoice, ControllerChoice, SimArgs};
+use anyhow::{Context, bail};
+use ipc_types::robot::RobotConfig;
+use keel_controller::balance::BalanceParams;
+use keel_controller::stepping;
+use keel_controller::support::{ConvexPolygon, FootPlacement};
+use serde::Serialize;
+use std::path::PathBuf;
+
+/// `keel push-sweep` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SweepArgs {
+    /// Robot config (TOML); the embedded reference robot when absent.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Number of push directions, evenly spaced from +x (forward) counter-clockwise.
+    #[arg(long, default_value_t = 8)]
+    pub directions: usize,
+    /// Push duration, s.
+    #[arg(long, default_value_t = 0.1)]
+    pub push_duration: f64,
+    /// Bisection stops when the bracket is narrower than this, N·s.
+    #[arg(long, default_value_t = 0.5)]
+    pub resolution: f64,
+    /// Balance law.
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerChoice>,
+    /// Controller overrides, as for `keel sim --set`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One direction's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct DirectionResult {
+    /// Push direction, degrees from +x counter-clockwise.
+    pub direction_deg: f64,
+    /// Largest impulse survived, N·s.
+    pub survived_ns: f64,
+    /// Smallest impulse that made it fall, N·s.
+    pub fell_ns: f64,
+    /// Ankle-strategy limit, N·s.
+    pub ankle_limit_ns: f64,
+    /// One-step limit, N·s.
+    pub one_step_limit_ns: f64,
+    /// `survived_ns / one_step_limit_ns`.
+    pub ratio_to_one_step: f64,
+    /// Simulations run for this direction.
+    pub runs: u32,
+}
+
+/// The sweep's report.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepReport {
+    /// Controller kind.
+    pub controller: String,
+    /// Push duration, s.
+    pub push_duration_s: f64,
+    /// Per direction.
+    pub directions: Vec<DirectionResult>,
+    /// Smallest ratio over the directions.
+    pub min_ratio_to_one_step: f64,
+}
+
+/// Distance from `from` along unit `u` to the boundary of the convex `poly` (which contains
+/// `from`), m.
+fn ray_to_edge(poly: &ConvexPolygon, from: [f64; 2], u: [f64; 2]) -> f64 {
+    let (mut lo, mut hi) = (0.0, 2.0);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if poly.contains([from[0] + u[0] * mid, from[1] + u[1] * mid]) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
+}
+
+/// The analytic limits along direction `u`: (ankle, one step), N·s.
+fn analytic_limits(
+    robot: &RobotConfig,
+    params: &BalanceParams,
+    u: [f64; 2],
+    t_push: f64,
+) -> (f64, f64) {
+    let g = &robot.geometry;
+    let (w, m) = (g.omega(), g.mass_kg);
+    let half = g.hip_width_m / 2.0;
+    let feet =
+        [ipc_types::robot::Leg::Left, ipc_types::robot::Leg::Right].map(|leg| FootPlacement {
+            ankle_xy_m: [0.0, leg.side() * half],
+            yaw_rad: 0.0,
+            sole_bounds_m: g.sole.bounds(leg),
+        });
+    let poly = ConvexPolygon::from_feet(&feet).expect("two feet");
+    let edge = ray_to_edge(&poly, [0.0, 0.0], u);
+    let ankle = stepping::ankle_limit_impulse(edge, t_push, w, m);
+    // The landing foot's sole extent along u (the leg on the side of u steps).
+    let leg = if u[1] >= 0.0 {
+        ipc_types::robot::Leg::Left
+    } else {
+        ipc_types::robot::Leg::Right
+    };
+    let one_foot = ConvexPolygon::from_feet(&[FootPlacement {
+        ankle_xy_m: [0.0, 0.0],
+        yaw_rad: 0.0,
+        sole_bounds_m: g.sole.bounds(leg),
+    }])
+    .expect("one foot");
+    let sole_edge = ray_to_edge(&one_foot, [0.0, 0.0], u);
+    let hip_along = half * u[1].abs();
+    let swing = params.stepping.swing_time_s;
+    let captured = |j: f64| {
+        let f = j / t_push;
+        // 1-D LIPM along u, CoP at the edge throughout, force during the push.
+        let k = m * w * w;
+        let after = |c0: f64, v0: f64, p: f64, force: f64, t: f64| {
+            let pe = p - force / k;
+            let (ch, sh) = ((w * t).cosh(), (w * t).sinh());
+            (
+                pe + (c0 - pe) * ch + v0 / w * sh,
+                w * (c0 - pe) * sh + v0 * ch,
+            )
+        };
+        let (c1, v1) = after(0.0, 0.0, edge, f, t_push);
+        let (c2, v2) = after(c1, v1, edge, 0.0, swing);
+        let xi = c2 + v2 / w;
+        let reach = c2 + hip_along + params.stepping.max_reach_m + sole_edge;
+        xi <= reach
+    };
+    let (mut lo, mut hi) = (0.0, 1.0);
+    while captured(hi) && hi < 1e4 {
+        lo = hi;
+        hi *= 2.0;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if captured(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    (ankle, lo)
+}
+
+fn scenario_text(force: [f64; 2], t_push: f64) -> String {
+    format!(
+        "[[push]]\nkind = \"impulse\"\nstart_s = 1.0\nduration_s = {t_push}\nforce_n = [{}, {}]\n",
+        force[0], force[1]
+    )
+}
+
+/// Runs the sweep.
+pub fn run(args: &SweepArgs) -> anyhow::Result<SweepReport> {
+    ipc_types::process::install_termination_handler();
+    if args.directions == 0 {
+        bail!("--directions must be at least 1");
+    }
+    if !(args.push_duration.is_finite() && args.push_duration > 0.0) {
+        bail!("--push-duration must be a positive number of seconds");
+    }
+    if !(args.resolution.is_finite() && args.resolution > 0.0) {
+        bail!("--resolution must be a positive number of N·s");
+    }
+    let text = match &args.config {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
+        None => ipc_types::robot::REFERENCE_ROBOT_TOML.to_string(),
+    };
+    let origin = args
+        .config
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or("<embedded reference robot>".into());
+    let text = sim::apply_controller_overrides(&text, None, args.controller, &args.set)?;
+    let robot = RobotConfig::from_toml(&text, &origin)?;
+    let params = BalanceParams::from_robot(&robot)?;
+    let dir = std::env::temp_dir().join(format!("keel-sweep-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let config_path = dir.join("robot.toml");
+    std::fs::write(&config_path, &text)?;
+
+    let mut results = Vec::new();
+    for k in 0..args.directions {
+        let theta = std::f64::consts::TAU * k as f64 / args.directions as f64;
+        let u = [theta.cos(), theta.sin()];
+        let (ankle, one_step) = analytic_limits(&robot, &params, u, args.push_duration);
+        let mut runs = 0u32;
+        let mut survives = |j: f64| -> anyhow::Result<bool> {
+            runs += 1;
+            let f = j / args.push_duration;
+            let sc = dir.join(format!("push-{k}-{runs}.toml"));
+            std::fs::write(&sc, scenario_text([f * u[0], f * u[1]], args.push_duration))?;
+            let sim_args = SimArgs {
+                config: Some(config_path.clone()),
+                scenario: Some(sc),
+                duration: Some(4.0),
+                lockstep: true,
+                json: false,
+                bus: BusChoice::Shm,
+                instance: None,
+                run_dir: Some(dir.join("run")),
+                frame_log: None,
+                timeout: 120.0,
+                controller: None,
+                set: Vec::new(),
+                trace: None,
+                quiet: true,
+            };
+            let r = sim::run(&sim_args)?;
+            if !args.json {
+                eprint!(
+                    "\r{:5.1}°: {j:6.2} N·s {}   ",
+                    theta.to_degrees(),
+                    if r.fell || r.controller_fault {
+                        "fell"
+                    } else {
+                        "stood"
+                    }
+                );
+            }
+            Ok(!r.fell && !r.controller_fault)
+        };
+        // Bracket: the ankle limit's half survives; grow the upper end until it falls.
+        let mut lo = 0.0;
+        let mut hi = one_step.max(ankle) * 1.2;
+        while survives(hi)? {
+            lo = hi;
+            hi *= 1.5;
+            if hi > 20.0 * one_step.max(1.0) {
+                bail!(
+                    "direction {:.0}°: survived {hi} N·s, beyond any plausible limit",
+                    theta.to_degrees()
+                );
+            }
+        }
+        while hi - lo > args.resolution {
+            if ipc_types::process::terminate_requested() {
+                bail!("interrupted");
+            }
+            let mid = 0.5 * (lo + hi);
+            if survives(mid)? {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        results.push(DirectionResult {
+            direction_deg: theta.to_degrees(),
+            survived_ns: lo,
+            fell_ns: hi,
+            ankle_limit_ns: ankle,
+            one_step_limit_ns: one_step,
+            ratio_to_one_step: lo / one_step,
+            runs,
+        });
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let rep = SweepReport {
+        controller: params.kind.name().to_string(),
+        push_duration_s: args.push_duration,
+        min_ratio_to_one_step: results
+            .iter()
+            .map(|r| r.ratio_to_one_step)
+            .fold(f64::INFINITY, f64::min),
+        directions: results,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&rep)?);
+    } else {
+        eprintln!();
+        println!(
+            "push sweep ({} controller, {} s pushes, lockstep): largest impulse survived vs the LIPM limits",
+            rep.controller, rep.push_duration_s
+        );
+        println!(
+            "  direction   survived   (fell at)   ankle limit   one-step limit   survived/one-step"
+        );
+        for r in &rep.directions {
+            println!(
+                "  {:6.1}°   {:6.2} N·s  ({:6.2})    {:6.2} N·s     {:6.2} N·s        {:5.0} %",
+                r.direction_deg,
+                r.survived_ns,
+                r.fell_ns,
+                r.ankle_limit_ns,
+                r.one_step_limit_ns,
+                100.0 * r.ratio_to_one_step
+            );
+        }
+    }
+    Ok(rep)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn analytic_limits_grow_with_the_edge_and_stepping_beats_the_ankles() {
+        let robot = RobotConfig::reference();
+        let params = BalanceParams::from_robot(&robot).unwrap();
+        let (fwd_ankle, fwd_step) = analytic_limits(&robot, &params, [1.0, 0.0], 0.1);
+        let (back_ankle, _) = analytic_limits(&robot, &params, [-1.0, 0.0], 0.1);
+        // Forward edge 0.14 m, back 0.08 m: the ankle limit scales with it.
+        assert!((fwd_ankle / back_ankle - 0.14 / 0.08).abs() < 1e-6);
+        // Small-push limit m·ω·e, corrected for the push duration.
+        let g = &robot.geometry;
+        let j0 = g.mass_kg * g.omega() * 0.14;
+        assert!(
+            fwd_ankle > j0 && fwd_ankle < 1.3 * j0,
+            "{fwd_ankle} vs {j0}"
+        );
+        assert!(fwd_step > 1.5 * fwd_ankle, "{fwd_step} vs {fwd_ankle}");
+    }
+
+    #[test]
+    fn ray_reaches_the_polygon_edge() {
+        let poly =
+            ConvexPolygon::hull(&[[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]).unwrap();
+        assert!((ray_to_edge(&poly, [0.0, 0.0], [1.0, 0.0]) - 1.0).abs() < 1e-9);
+        let d = std::f64::consts::FRAC_1_SQRT_2;
+        assert!((ray_to_edge(&poly, [0.0, 0.0], [d, d]) - 2f64.sqrt()).abs() < 1e-9);
+    }
+}

@@ -12,7 +12,7 @@ candump -L -r 8388608 any > "$scratch/can.log" &
 dump=$!
 sleep 0.3
 keel sim --lockstep --duration 10 --bus socketcan --json \
-    --scenario tests/scenarios/push_50n_px.toml --instance hil1 > "$scratch/report.json"
+    --scenario tests/scenarios/impulse_50n_100ms_px.toml --instance hil1 > "$scratch/report.json"
 status=$?
 sleep 0.3
 kill "$dump"

@@ -384,7 +384,7 @@ mod tests {
         assert_eq!(align_of::<JointStateSample>(), 8);
         assert_eq!(
             size_of::<ControllerTelemetry>(),
-            16 + 6 * 8 + 5 * 16 + 8 + 8
+            16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8
         );
         assert_eq!(size_of::<VelocityCommand>(), 16 + 24);
         assert_eq!(size_of::<FootTruth>(), 24 + 16 + 8 + 8);

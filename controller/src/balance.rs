@@ -1049,7 +1049,9 @@ impl BalanceController {
                 // its reach, must step whatever the capture point says.
                 let forced = Leg::BOTH.into_iter().find(|&leg| {
                     let i = leg as usize;
-                    let lifted = kin.sole[i].z - kin.sole[1 - i].z > LOST_CONTACT_M;
+                    // (Not just after a touchdown: the landing foot may still be settling flat.)
+                    let lifted = kin.sole[i].z - kin.sole[1 - i].z > LOST_CONTACT_M
+                        && now - self.last_touchdown_s >= self.params.stepping.settle_s;
                     let hip = self.estimator.legs().hip(leg);
                     let stretch = (kin.ankle[i].x - hip.x).hypot(kin.ankle[i].y - hip.y);
                     lifted || stretch > self.params.stepping.max_reach_m + STRETCH_MARGIN_M
@@ -1224,9 +1226,16 @@ impl BalanceController {
             let i = s.leg as usize;
             let st = 1 - i;
             if !s.lift && phase < self.params.stepping.replan_until {
-                let t_rem = (s.duration_s - (now - s.started_s)).max(0.0);
-                let xi_td =
+                let t_rem = (s.duration_s - (now - s.started_s)).max(0.0)
+                    + self.params.stepping.landing_delay_s;
+                let xi_pred =
                     stepping::predict_capture_point(xi, p_des, force, w, self.mass_kg, t_rem);
+                // Land a little beyond the predicted capture point (away from the stance CoP), so
+                // that an underestimate still leaves it inside the new sole.
+                let d = [xi_pred[0] - p_des[0], xi_pred[1] - p_des[1]];
+                let len = d[0].hypot(d[1]).max(1e-9);
+                let off = self.params.stepping.capture_offset_m;
+                let xi_td = [xi_pred[0] + d[0] / len * off, xi_pred[1] + d[1] / len * off];
                 let c_td = stepping::predict_com(c, v, p_des, force, w, self.mass_kg, t_rem);
                 let hip = self.estimator.legs().hip(s.leg);
                 let hip_td = [c_td[0] + hip.x, c_td[1] + hip.y];

@@ -69,6 +69,12 @@ pub struct SteppingParams {
     pub settle_s: f64,
     /// The foothold is re-planned until this fraction of the swing, then frozen. Default 0.7.
     pub replan_until: f64,
+    /// The foothold lies this far beyond the predicted capture point, away from the stance
+    /// CoP, m (slack for an underestimate). Default 0.015.
+    pub capture_offset_m: f64,
+    /// Expected lag of the touchdown behind the nominal swing end, s (the prediction horizon
+    /// adds it). Default 0.015.
+    pub landing_delay_s: f64,
     /// Swing-leg gains.
     pub swing_gains: SwingGains,
 }
@@ -84,6 +90,8 @@ impl Default for SteppingParams {
             min_foot_separation_m: 0.14,
             settle_s: 0.05,
             replan_until: 0.7,
+            capture_offset_m: 0.015,
+            landing_delay_s: 0.015,
             swing_gains: SwingGains::default(),
         }
     }
@@ -106,6 +114,14 @@ impl SteppingParams {
         pos("step_height_m", self.step_height_m)?;
         pos("max_reach_m", self.max_reach_m)?;
         pos("min_foot_separation_m", self.min_foot_separation_m)?;
+        for (field, v) in [
+            ("capture_offset_m", self.capture_offset_m),
+            ("landing_delay_s", self.landing_delay_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err((field, format!("must be a finite number ≥ 0, got {v}")));
+            }
+        }
         if !(self.settle_s.is_finite() && self.settle_s >= 0.0) {
             return Err(("settle_s", format!("must be ≥ 0 s, got {}", self.settle_s)));
         }

@@ -1,18 +1,21 @@
 //! `keel push-sweep`: for each of `--directions` push directions, the largest impulse (a constant
 //! force over `--push-duration`) the standing robot survives, found by bisection over lockstep
-//! `keel sim` runs, printed beside two analytic limits of the LIPM along that direction:
+//! `keel sim` runs, printed beside two analytic limits of the LIPM along that direction `u`
+//! (one axis: the CoM at rest over the midpoint of the ankles, the CoP always at the farthest
+//! point along `u` its support allows, i.e. the support function `h(u) = max p·u`):
 //!
-//! - **ankle**: the capture point reaches the support polygon's edge `e` at the end of the push
-//!   with the CoP held at that edge from the start: `J = m·ω²·e·E/(E − 1)·T`, `E = e^{ωT}`
+//! - **ankle**: the capture point reaches `h(u)` of the double-support polygon at the end of
+//!   the push, the CoP there from the start: `J = m·ω²·h·E/(E − 1)·T`, `E = e^{ωT}`
 //!   ([`keel_controller::stepping::ankle_limit_impulse`]);
-//! - **one step**: the step starts when the push ends, the CoP held at the polygon edge, and
-//!   lands `stepping.swing_time_s` later with its ankle `stepping.max_reach_m` beyond the swing
-//!   hip's ground projection at touchdown (the CoM position then from the LIPM, the hip offset
-//!   along the direction); the capture point at touchdown must lie within that foot's sole.
-//!   The largest such impulse is found by bisection on this closed-form condition.
+//! - **one step**: the leg on the side of `u` steps when the push ends; during the swing
+//!   (`stepping.swing_time_s`) the CoP can only be on the stance sole, at its `h(u)`; the foot
+//!   lands with its ankle `stepping.max_reach_m` beyond the swing hip's ground projection at
+//!   touchdown (the CoM then from the LIPM), and the capture point at touchdown must lie within
+//!   that sole's `h(u)`. The largest such impulse is found by bisection on this closed-form
+//!   condition.
 //!
-//! Both are idealisations (one axis, the CoP anywhere on the polygon's edge, instantaneous
-//! load transfer); the sweep's survivable impulse is what the whole stack achieves.
+//! Both are idealisations (one axis, instantaneous load transfer, no trigger delay); the
+//! sweep's survivable impulse is what the whole stack achieves.
 
 use crate::sim::{self, BusChoice, ControllerChoice, SimArgs};
 use anyhow::{Context, bail};
@@ -81,19 +84,13 @@ pub struct SweepReport {
     pub min_ratio_to_one_step: f64,
 }
 
-/// Distance from `from` along unit `u` to the boundary of the convex `poly` (which contains
-/// `from`), m.
-fn ray_to_edge(poly: &ConvexPolygon, from: [f64; 2], u: [f64; 2]) -> f64 {
-    let (mut lo, mut hi) = (0.0, 2.0);
-    for _ in 0..60 {
-        let mid = 0.5 * (lo + hi);
-        if poly.contains([from[0] + u[0] * mid, from[1] + u[1] * mid]) {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    lo
+/// Support function of the convex `poly` along unit `u`: the largest `p·u` over its vertices,
+/// m.
+fn support(poly: &ConvexPolygon, u: [f64; 2]) -> f64 {
+    poly.vertices()
+        .iter()
+        .map(|v| v[0] * u[0] + v[1] * u[1])
+        .fold(f64::NEG_INFINITY, f64::max)
 }
 
 /// The analytic limits along direction `u`: (ankle, one step), N·s.
@@ -103,36 +100,42 @@ fn analytic_limits(
     u: [f64; 2],
     t_push: f64,
 ) -> (f64, f64) {
+    use ipc_types::robot::Leg;
     let g = &robot.geometry;
     let (w, m) = (g.omega(), g.mass_kg);
     let half = g.hip_width_m / 2.0;
-    let feet =
-        [ipc_types::robot::Leg::Left, ipc_types::robot::Leg::Right].map(|leg| FootPlacement {
-            ankle_xy_m: [0.0, leg.side() * half],
-            yaw_rad: 0.0,
-            sole_bounds_m: g.sole.bounds(leg),
-        });
-    let poly = ConvexPolygon::from_feet(&feet).expect("two feet");
-    let edge = ray_to_edge(&poly, [0.0, 0.0], u);
-    let ankle = stepping::ankle_limit_impulse(edge, t_push, w, m);
-    // The landing foot's sole extent along u (the leg on the side of u steps).
-    let leg = if u[1] >= 0.0 {
-        ipc_types::robot::Leg::Left
-    } else {
-        ipc_types::robot::Leg::Right
-    };
-    let one_foot = ConvexPolygon::from_feet(&[FootPlacement {
-        ankle_xy_m: [0.0, 0.0],
+    let foot = |leg: Leg, ankle: [f64; 2]| FootPlacement {
+        ankle_xy_m: ankle,
         yaw_rad: 0.0,
         sole_bounds_m: g.sole.bounds(leg),
-    }])
-    .expect("one foot");
-    let sole_edge = ray_to_edge(&one_foot, [0.0, 0.0], u);
+    };
+    let at = |leg: Leg| [0.0, leg.side() * half];
+    let both = ConvexPolygon::from_feet(&[
+        foot(Leg::Left, at(Leg::Left)),
+        foot(Leg::Right, at(Leg::Right)),
+    ])
+    .expect("two feet");
+    let edge = support(&both, u);
+    let ankle = stepping::ankle_limit_impulse(edge, t_push, w, m);
+    // The leg on the side of u steps; the other one stands.
+    let (swing, stance) = if u[1] >= 0.0 {
+        (Leg::Left, Leg::Right)
+    } else {
+        (Leg::Right, Leg::Left)
+    };
+    let stance_edge = support(
+        &ConvexPolygon::from_feet(&[foot(stance, at(stance))]).expect("one foot"),
+        u,
+    );
+    let sole_edge = support(
+        &ConvexPolygon::from_feet(&[foot(swing, [0.0, 0.0])]).expect("one foot"),
+        u,
+    );
     let hip_along = half * u[1].abs();
-    let swing = params.stepping.swing_time_s;
+    let swing_s = params.stepping.swing_time_s;
     let captured = |j: f64| {
         let f = j / t_push;
-        // 1-D LIPM along u, CoP at the edge throughout, force during the push.
+        // 1-D LIPM along u.
         let k = m * w * w;
         let after = |c0: f64, v0: f64, p: f64, force: f64, t: f64| {
             let pe = p - force / k;
@@ -143,7 +146,7 @@ fn analytic_limits(
             )
         };
         let (c1, v1) = after(0.0, 0.0, edge, f, t_push);
-        let (c2, v2) = after(c1, v1, edge, 0.0, swing);
+        let (c2, v2) = after(c1, v1, stance_edge, 0.0, swing_s);
         let xi = c2 + v2 / w;
         let reach = c2 + hip_along + params.stepping.max_reach_m + sole_edge;
         xi <= reach
@@ -336,11 +339,22 @@ mod tests {
     }
 
     #[test]
-    fn ray_reaches_the_polygon_edge() {
+    fn support_function_is_the_farthest_vertex_along_the_direction() {
         let poly =
             ConvexPolygon::hull(&[[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]).unwrap();
-        assert!((ray_to_edge(&poly, [0.0, 0.0], [1.0, 0.0]) - 1.0).abs() < 1e-9);
+        assert!((support(&poly, [1.0, 0.0]) - 1.0).abs() < 1e-12);
         let d = std::f64::consts::FRAC_1_SQRT_2;
-        assert!((ray_to_edge(&poly, [0.0, 0.0], [d, d]) - 2f64.sqrt()).abs() < 1e-9);
+        assert!((support(&poly, [d, d]) - 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn lateral_one_step_limit_counts_the_stance_sole_only() {
+        // Sideways, the swing foot is in the air: the CoP can go no further than the stance
+        // sole's inner edge (y = −0.05 m), so the limit is far below a CoP at the outer edge.
+        let robot = RobotConfig::reference();
+        let params = BalanceParams::from_robot(&robot).unwrap();
+        let (_, side) = analytic_limits(&robot, &params, [0.0, 1.0], 0.1);
+        let (_, fwd) = analytic_limits(&robot, &params, [1.0, 0.0], 0.1);
+        assert!(side > 0.0 && side < fwd, "{side} vs {fwd}");
     }
 }

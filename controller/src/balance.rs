@@ -61,6 +61,16 @@ pub struct PdGains {
     pub kd_nm_s_per_rad: f64,
 }
 
+impl PdGains {
+    /// Gains `kp` (N·m/rad) and `kd` (N·m·s/rad).
+    pub const fn new(kp_nm_per_rad: f64, kd_nm_s_per_rad: f64) -> Self {
+        Self {
+            kp_nm_per_rad,
+            kd_nm_s_per_rad,
+        }
+    }
+}
+
 /// Stance PD gains per joint kind. The ankles are torque-controlled (kp = kd = 0) and have none.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -77,15 +87,11 @@ pub struct StanceGains {
 
 impl Default for StanceGains {
     fn default() -> Self {
-        let pd = |kp, kd| PdGains {
-            kp_nm_per_rad: kp,
-            kd_nm_s_per_rad: kd,
-        };
         Self {
-            hip_yaw: pd(60.0, 1.5),
-            hip_roll: pd(250.0, 3.0),
-            hip_pitch: pd(250.0, 3.0),
-            knee: pd(400.0, 4.0),
+            hip_yaw: PdGains::new(60.0, 1.5),
+            hip_roll: PdGains::new(250.0, 3.0),
+            hip_pitch: PdGains::new(250.0, 3.0),
+            knee: PdGains::new(400.0, 4.0),
         }
     }
 }
@@ -672,7 +678,18 @@ pub struct BalanceController {
     steps_taken: u32,
     lift_done: bool,
     last_zmp_est: [f64; 2],
-    mpc_input: MpcInput,
+    mpc_state: MpcState,
+}
+
+/// What the last tick estimated, for the MPC problem.
+#[derive(Debug, Clone, Copy, Default)]
+struct MpcState {
+    time_s: f64,
+    com_m: [f64; 2],
+    com_vel_m_s: [f64; 2],
+    com_acc_m_s2: [f64; 2],
+    force_n: [f64; 2],
+    foot_yaw_rad: [f64; 2],
 }
 
 impl BalanceController {
@@ -740,7 +757,7 @@ impl BalanceController {
             steps_taken: 0,
             lift_done: false,
             last_zmp_est: [0.0; 2],
-            mpc_input: MpcInput::default(),
+            mpc_state: MpcState::default(),
         })
     }
 
@@ -769,10 +786,27 @@ impl BalanceController {
         self.time_s
     }
 
-    /// The MPC problem for the state of the last tick (double support; the MPC thread solves
-    /// it). allocates: no, blocks: no.
-    pub fn mpc_input(&self) -> &MpcInput {
-        &self.mpc_input
+    /// The MPC problem for the state of the last tick: its CoM state and force estimate, the
+    /// double-support polygon and rest point (the MPC thread solves it). allocates: no,
+    /// blocks: no.
+    pub fn mpc_input(&self) -> MpcInput {
+        let st = &self.mpc_state;
+        let polygon = self.support_polygon(&st.foot_yaw_rad, [true, true]);
+        let (edges, edge_count) = halfplanes_of(polygon.vertices());
+        let rest = self.double_rest(&self.feet_w);
+        let w2 = self.omega_per_s * self.omega_per_s;
+        MpcInput {
+            time_s: st.time_s,
+            com_m: st.com_m,
+            com_vel_m_s: st.com_vel_m_s,
+            com_acc_m_s2: st.com_acc_m_s2,
+            com_ref_m: rest,
+            velocity_ref_m_s: [0.0; 2],
+            zmp_ref_m: [0, 1].map(|i| rest[i] + st.force_n[i] / (self.mass_kg * w2)),
+            edges,
+            edge_count,
+            external_force_n: st.force_n,
+        }
     }
 
     /// Forgets the velocity and force estimates (call after a gap in the joint data, before
@@ -853,18 +887,36 @@ impl BalanceController {
         }
     }
 
-    /// World CoM from the feet in contact. allocates: no.
-    fn com_world(&self, k: &Kinematics, contact: [bool; 2]) -> [f64; 2] {
-        let (mut c, mut n) = ([0.0; 2], 0.0);
-        for leg in Leg::BOTH {
-            let i = leg as usize;
-            if contact[i] {
-                c[0] += self.feet_w[i][0] - k.ankle[i].x;
-                c[1] += self.feet_w[i][1] - k.ankle[i].y;
-                n += 1.0;
-            }
+    /// The double-support rest point: the midpoint of the ankles `feet_w` plus
+    /// `rest_offset_m`. allocates: no.
+    fn double_rest(&self, feet_w: &[[f64; 2]; 2]) -> [f64; 2] {
+        let r = self.params.rest_offset_m;
+        [
+            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
+            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
+        ]
+    }
+
+    /// A swing of `leg` starting now from where it stands: a capture step, or the scripted
+    /// lift (`lift`, which requires `foot_lift`). allocates: no.
+    fn new_swing(&self, leg: Leg, lift: bool, now: f64, q: &[f64]) -> Swing {
+        let (duration_s, height_m) = match self.params.foot_lift.filter(|_| lift) {
+            Some(l) => (l.hold_s, l.height_m),
+            None => (
+                self.params.stepping.swing_time_s,
+                self.params.stepping.step_height_m,
+            ),
+        };
+        Swing {
+            leg,
+            lift,
+            started_s: now,
+            duration_s,
+            height_m,
+            from_m: self.feet_w[leg as usize],
+            to_m: self.feet_w[leg as usize],
+            last_q: self.estimator.leg_angles(q, leg),
         }
-        [c[0] / n, c[1] / n]
     }
 
     /// One control tick. `q` (rad), `qd` (rad/s) and `tau` (N·m, measured) are indexed by robot
@@ -928,23 +980,11 @@ impl BalanceController {
             feet_w = [0, 1].map(|i| [kin.ankle[i].x - mid[0], kin.ankle[i].y - mid[1]]);
         }
         // Rest posture first: an unreachable one is an error, and nothing may change before it.
-        let c = {
-            let saved = self.feet_w;
-            self.feet_w = feet_w;
-            let c = self.com_world(&kin, contact);
-            self.feet_w = saved;
-            c
-        };
+        let c = com_world(&feet_w, &kin, contact);
         let rest_com_rel = |rest: [f64; 2], foot: [f64; 2]| {
             Vector3::new(foot[0] - rest[0], foot[1] - rest[1], -self.com_height_m)
         };
-        let double_rest = {
-            let r = self.params.rest_offset_m;
-            [
-                (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
-                (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
-            ]
-        };
+        let double_rest = self.double_rest(&feet_w);
         let mut stance_targets = [[0.0; 6]; 2];
         for leg in Leg::BOTH {
             let i = leg as usize;
@@ -1035,7 +1075,7 @@ impl BalanceController {
         let force_shift = [0, 1].map(|i| force[i] / (self.mass_kg * w * w));
 
         // Support phase transitions.
-        let polygon = self.support_polygon(&kin, contact);
+        let polygon = self.support_polygon(&kin.yaw, contact);
         let cp_margin = polygon.signed_distance(xi);
         let mut steps_taken = self.steps_taken;
         let mut support = self.support;
@@ -1056,18 +1096,7 @@ impl BalanceController {
                     let stretch = (kin.ankle[i].x - hip.x).hypot(kin.ankle[i].y - hip.y);
                     lifted || stretch > self.params.stepping.max_reach_m + STRETCH_MARGIN_M
                 });
-                let start = |leg: Leg| {
-                    Support::Swing(Swing {
-                        leg,
-                        lift: false,
-                        started_s: now,
-                        duration_s: self.params.stepping.swing_time_s,
-                        height_m: self.params.stepping.step_height_m,
-                        from_m: feet_w[leg as usize],
-                        to_m: feet_w[leg as usize],
-                        last_q: self.estimator.leg_angles(q, leg),
-                    })
-                };
+                let start = |leg: Leg| Support::Swing(self.new_swing(leg, false, now, q));
                 if let Some(l) = lift_due {
                     let stance = other(l.leg);
                     support = Support::Shift {
@@ -1078,7 +1107,7 @@ impl BalanceController {
                     support = start(leg);
                 } else if self.params.stepping.enabled
                     && now - self.last_touchdown_s >= self.params.stepping.settle_s
-                    && self.should_step(c, v, xi, cp_margin)
+                    && self.should_step(c, v, cp_margin)
                 {
                     support = start(self.swing_leg(xi, double_rest, loads_share));
                 }
@@ -1089,21 +1118,7 @@ impl BalanceController {
                 if (d < SHIFT_DONE_M && v[0].hypot(v[1]) < SHIFT_DONE_M_S)
                     || now - since_s > SHIFT_TIMEOUT_S
                 {
-                    let l = self
-                        .params
-                        .foot_lift
-                        .expect("a shift comes from a foot lift");
-                    let leg = other(stance);
-                    support = Support::Swing(Swing {
-                        leg,
-                        lift: true,
-                        started_s: now,
-                        duration_s: l.hold_s,
-                        height_m: l.height_m,
-                        from_m: feet_w[leg as usize],
-                        to_m: feet_w[leg as usize],
-                        last_q: self.estimator.leg_angles(q, leg),
-                    });
+                    support = Support::Swing(self.new_swing(other(stance), true, now, q));
                 }
             }
             Support::Swing(s) => {
@@ -1123,14 +1138,6 @@ impl BalanceController {
                 }
             }
         }
-        let contact_next = match support {
-            Support::Swing(s) => {
-                let mut k = [true, true];
-                k[s.leg as usize] = false;
-                k
-            }
-            _ => [true, true],
-        };
         let feet_w = self.feet_w;
 
         // The balance law: desired ZMP and where it may go.
@@ -1140,13 +1147,7 @@ impl BalanceController {
             Support::Double | Support::Shift { .. } => {
                 let rest = match support {
                     Support::Shift { stance, .. } => self.lift_com_target(stance),
-                    _ => {
-                        let r = self.params.rest_offset_m;
-                        [
-                            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
-                            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
-                        ]
-                    }
+                    _ => self.double_rest(&feet_w),
                 };
                 let mut c_ref = rest;
                 let mut v_ref = [0.0; 2];
@@ -1187,11 +1188,7 @@ impl BalanceController {
                     // (the CoP at the stance sole's inner edge gives the return a head start).
                     let phase = (now - s.started_s) / s.duration_s;
                     let target = if phase > 1.0 - LIFT_RAMP {
-                        let r = self.params.rest_offset_m;
-                        [
-                            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
-                            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
-                        ]
+                        self.double_rest(&feet_w)
                     } else {
                         self.lift_com_target(other(s.leg))
                     };
@@ -1268,8 +1265,7 @@ impl BalanceController {
         for leg in Leg::BOTH {
             let i = leg as usize;
             let lj = &self.legs[i];
-            if let Some((sl, sq)) = swing_q.filter(|(sl, _)| *sl == leg) {
-                let _ = sl;
+            if let Some((_, sq)) = swing_q.filter(|(sl, _)| *sl == leg) {
                 let g = &self.params.stepping.swing_gains;
                 for kind in JointKind::CHAIN {
                     let k = kind as usize;
@@ -1335,31 +1331,18 @@ impl BalanceController {
             }
         }
 
-        // The MPC's next problem: the double-support state and polygon.
-        let acc = [0, 1].map(|i| w * w * (c[i] - zmp_est[i]) + force[i] / self.mass_kg);
-        let double_poly = self.support_polygon(&kin, [true, true]);
-        let (edges, edge_count) = halfplanes_of(double_poly.vertices());
-        let r = self.params.rest_offset_m;
-        let mid_rest = [
-            (feet_w[0][0] + feet_w[1][0]) / 2.0 + r[0],
-            (feet_w[0][1] + feet_w[1][1]) / 2.0 + r[1],
-        ];
-        self.mpc_input = MpcInput {
+        // The MPC's next problem is built from this state when the loop asks for it.
+        self.mpc_state = MpcState {
             time_s: now,
             com_m: c,
             com_vel_m_s: v,
-            com_acc_m_s2: acc,
-            com_ref_m: mid_rest,
-            velocity_ref_m_s: [0.0; 2],
-            zmp_ref_m: [mid_rest[0] + force_shift[0], mid_rest[1] + force_shift[1]],
-            edges,
-            edge_count,
-            external_force_n: force,
+            com_acc_m_s2: [0, 1].map(|i| w * w * (c[i] - zmp_est[i]) + force[i] / self.mass_kg),
+            force_n: force,
+            foot_yaw_rad: kin.yaw,
         };
-        let _ = contact_next;
         self.support = support;
         self.steps_taken = steps_taken;
-        let poly_now = self.support_polygon(&kin, self.contact());
+        let poly_now = self.support_polygon(&kin.yaw, self.contact());
         Ok(BalanceTelemetry {
             com_m: c,
             com_vel_m_s: v,
@@ -1420,7 +1403,7 @@ impl BalanceController {
     /// Whether the ankles can no longer stop the CoM: the capture point near the polygon edge,
     /// or the CoM's stopping point along the ankle line (decelerated at the most the shared CoP
     /// offset can do) beyond the outer ankle. allocates: no.
-    fn should_step(&self, c: [f64; 2], v: [f64; 2], _xi: [f64; 2], cp_margin: f64) -> bool {
+    fn should_step(&self, c: [f64; 2], v: [f64; 2], cp_margin: f64) -> bool {
         if cp_margin < self.params.stepping.trigger_margin_m {
             return true;
         }
@@ -1487,10 +1470,10 @@ impl BalanceController {
     }
 
     /// Support polygon of the feet in `contact`, world frame. allocates: no, blocks: no.
-    fn support_polygon(&self, kin: &Kinematics, contact: [bool; 2]) -> ConvexPolygon {
+    fn support_polygon(&self, foot_yaw_rad: &[f64; 2], contact: [bool; 2]) -> ConvexPolygon {
         let foot = |leg: Leg| FootPlacement {
             ankle_xy_m: self.feet_w[leg as usize],
-            yaw_rad: kin.yaw[leg as usize],
+            yaw_rad: foot_yaw_rad[leg as usize],
             sole_bounds_m: self.sole_bounds[leg as usize],
         };
         // Finite feet never exceed the capacity; the estimate is finite.
@@ -1518,10 +1501,29 @@ impl BalanceController {
             minus[i] = q[i] - H_S * qd[i];
         }
         let (plus, minus) = (self.scratch[0], self.scratch[1]);
-        let a = self.com_world(&self.kinematics(&plus[..n], contact), contact);
-        let b = self.com_world(&self.kinematics(&minus[..n], contact), contact);
+        let a = com_world(&self.feet_w, &self.kinematics(&plus[..n], contact), contact);
+        let b = com_world(
+            &self.feet_w,
+            &self.kinematics(&minus[..n], contact),
+            contact,
+        );
         Ok([(a[0] - b[0]) / (2.0 * H_S), (a[1] - b[1]) / (2.0 * H_S)])
     }
+}
+
+/// World CoM from the ankles `feet_w` of the feet in `contact`: the mean of
+/// `ankle_world − ankle_from_pelvis`. allocates: no.
+fn com_world(feet_w: &[[f64; 2]; 2], k: &Kinematics, contact: [bool; 2]) -> [f64; 2] {
+    let (mut c, mut n) = ([0.0; 2], 0.0);
+    for leg in Leg::BOTH {
+        let i = leg as usize;
+        if contact[i] {
+            c[0] += feet_w[i][0] - k.ankle[i].x;
+            c[1] += feet_w[i][1] - k.ankle[i].y;
+            n += 1.0;
+        }
+    }
+    [c[0] / n, c[1] / n]
 }
 
 fn other(leg: Leg) -> Leg {

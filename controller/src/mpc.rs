@@ -57,8 +57,8 @@ const ROWS_PER_STEP: usize = MAX_EDGES + 4;
 /// 0.07 m/s velocity kick the CoM peaks 1.05 cm away and is back within 5 % of that after 1.24 s,
 /// with no overshoot (test `default_weights_return_a_kicked_com_to_rest_well_damped`). From a
 /// grid over w_j ∈ {1e-5..1e-2}, w_v ∈ {0.1, 1, 10}, w_c ∈ {1, 10, 100}, w_z ∈ {0, 1, 10}
-/// (ignored test `print_weight_grid`): the ratio w_c/w_v (1/s²) sets the return, 10 being
-/// critically damped (w_c/w_v = 100 overshoots 5-14 %, 1 takes 3-4 s); w_z = 1 slightly slows
+/// (explored once with the tests' `settling` closed loop while tuning): the ratio w_c/w_v
+/// (1/s²) sets the return, 10 being critically damped (w_c/w_v = 100 overshoots 5-14 %, 1 takes 3-4 s); w_z = 1 slightly slows
 /// and smooths the return (larger w_z lengthens it); w_j only regularises (1e-5..1e-3 give the
 /// same response, 1e-2 starts to lag), as in Wieber 2006 where it is small against the tracking
 /// weights.
@@ -1223,30 +1223,6 @@ mod tests {
         assert!(peak > 0.005, "{peak}");
         assert!(overshoot < 0.1, "overshoot {overshoot}");
         assert!((0.7..=1.6).contains(&settle), "settling time {settle} s");
-    }
-
-    #[test]
-    #[ignore = "tuning aid: prints settling metrics for a grid of weights"]
-    fn print_weight_grid() {
-        for wj in [1e-5, 1e-4, 1e-3, 1e-2] {
-            for wv in [0.1, 1.0, 10.0] {
-                for wc in [1.0, 10.0, 100.0] {
-                    for wz in [0.0, 1.0, 10.0] {
-                        let p = MpcParams {
-                            weight_jerk: wj,
-                            weight_velocity: wv,
-                            weight_position: wc,
-                            weight_zmp: wz,
-                            ..MpcParams::default()
-                        };
-                        let (peak, os, st) = settling(&p, 0.07);
-                        println!(
-                            "wj {wj:e} wv {wv} wc {wc} wz {wz}: peak {peak:.4} overshoot {os:.3} settle {st:.2}"
-                        );
-                    }
-                }
-            }
-        }
     }
 
     #[test]

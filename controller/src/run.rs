@@ -291,7 +291,7 @@ impl Tick {
                     {
                         link.requests.write(MpcRequest {
                             seq: link.next_seq,
-                            input: *self.ctrl.mpc_input(),
+                            input: self.ctrl.mpc_input(),
                         });
                         link.next_seq += 1;
                     }

@@ -32,16 +32,12 @@ pub struct SwingGains {
 
 impl Default for SwingGains {
     fn default() -> Self {
-        let pd = |kp, kd| PdGains {
-            kp_nm_per_rad: kp,
-            kd_nm_s_per_rad: kd,
-        };
         Self {
-            hip_yaw: pd(60.0, 1.5),
-            hip_roll: pd(150.0, 3.5),
-            hip_pitch: pd(150.0, 3.5),
-            knee: pd(150.0, 3.5),
-            ankle: pd(40.0, 1.5),
+            hip_yaw: PdGains::new(60.0, 1.5),
+            hip_roll: PdGains::new(150.0, 3.5),
+            hip_pitch: PdGains::new(150.0, 3.5),
+            knee: PdGains::new(150.0, 3.5),
+            ankle: PdGains::new(40.0, 1.5),
         }
     }
 }
@@ -240,29 +236,6 @@ pub fn ankle_limit_impulse(edge_m: f64, duration_s: f64, omega_per_s: f64, mass_
     mass_kg * omega_per_s * omega_per_s * edge_m * e / (e - 1.0) * duration_s
 }
 
-/// The largest impulse (N·s, constant force over `duration_s`) one step captures: the CoP held
-/// at the stance edge `stance_edge_m` from the start, the step triggered at the end of the push
-/// and landing `swing_s` later with its sole edge `reach_edge_m` from the initial CoM, where the
-/// capture point must then lie. allocates: no.
-pub fn one_step_limit_impulse(
-    stance_edge_m: f64,
-    reach_edge_m: f64,
-    duration_s: f64,
-    swing_s: f64,
-    omega_per_s: f64,
-    mass_kg: f64,
-) -> f64 {
-    // ξ − e grows by e^{ω·swing} after the push; at the end of the push it must be at most
-    // (reach − e)·e^{−ω·swing} + e. During the push (CoP at e):
-    // ξ(T) = e + (0 − e)·E + F/(mω²)·(E − 1).
-    let k = mass_kg * omega_per_s * omega_per_s;
-    let e_push = (omega_per_s * duration_s).exp();
-    let xi_end_max =
-        stance_edge_m + (reach_edge_m - stance_edge_m) * (-omega_per_s * swing_s).exp();
-    let f = k * (xi_end_max - stance_edge_m + stance_edge_m * e_push) / (e_push - 1.0);
-    f * duration_s
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -348,16 +321,6 @@ mod tests {
             let (c, v) = rk4(0.0, 0.0, edge, f, dur);
             assert_eq!(c + v / W <= edge, inside, "{scale}: ξ = {}", c + v / W);
         }
-    }
-
-    #[test]
-    fn one_step_limit_lands_the_capture_point_on_the_reach_edge() {
-        let (stance, reach, dur, swing) = (0.12, 0.45, 0.1, 0.3);
-        let j = one_step_limit_impulse(stance, reach, dur, swing, W, M);
-        let (c, v) = rk4(0.0, 0.0, stance, j / dur, dur);
-        let (c2, v2) = rk4(c, v, stance, 0.0, swing);
-        assert!((c2 + v2 / W - reach).abs() < 1e-6, "{}", c2 + v2 / W);
-        assert!(j > ankle_limit_impulse(stance, dur, W, M));
     }
 
     #[test]

@@ -372,17 +372,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     if !(duration.is_finite() && duration > 0.0) {
         bail!("--duration must be a positive number of seconds, got {duration}");
     }
-    let robot_text = match &args.config {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
-        }
-        None => ipc_types::robot::REFERENCE_ROBOT_TOML.to_string(),
-    };
-    let origin = args
-        .config
-        .as_ref()
-        .map(|p| p.display().to_string())
-        .unwrap_or("<embedded reference robot>".into());
+    let (robot_text, origin) = robot_config_text(args.config.as_deref())?;
     RobotConfig::from_toml(&robot_text, &origin)?; // the file itself must be valid
     let scenario_text = match &args.scenario {
         Some(p) => {
@@ -779,6 +769,21 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
         print_summary(&rep);
     }
     Ok(rep)
+}
+
+/// The robot config's text and its name for errors: the file at `path`, or the embedded
+/// reference robot.
+pub fn robot_config_text(path: Option<&std::path::Path>) -> anyhow::Result<(String, String)> {
+    Ok(match path {
+        Some(p) => (
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => (
+            ipc_types::robot::REFERENCE_ROBOT_TOML.to_string(),
+            "<embedded reference robot>".into(),
+        ),
+    })
 }
 
 fn on_off(b: bool) -> &'static str {

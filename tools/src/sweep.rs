@@ -18,7 +18,7 @@
 //! sweep's survivable impulse is what the whole stack achieves.
 
 use crate::sim::{self, BusChoice, ControllerChoice, SimArgs};
-use anyhow::{Context, bail};
+use anyhow::bail;
 use ipc_types::robot::RobotConfig;
 use keel_controller::balance::BalanceParams;
 use keel_controller::stepping;
@@ -135,19 +135,16 @@ fn analytic_limits(
     let swing_s = params.stepping.swing_time_s;
     let captured = |j: f64| {
         let f = j / t_push;
-        // 1-D LIPM along u.
-        let k = m * w * w;
-        let after = |c0: f64, v0: f64, p: f64, force: f64, t: f64| {
-            let pe = p - force / k;
-            let (ch, sh) = ((w * t).cosh(), (w * t).sinh());
+        // 1-D LIPM along u (the stepping module's analytic predictions, on one axis).
+        let after = |c0: f64, xi0: f64, p: f64, force: f64, t: f64| {
+            let v0 = w * (xi0 - c0);
             (
-                pe + (c0 - pe) * ch + v0 / w * sh,
-                w * (c0 - pe) * sh + v0 * ch,
+                stepping::predict_com([c0, 0.0], [v0, 0.0], [p, 0.0], [force, 0.0], w, m, t)[0],
+                stepping::predict_capture_point([xi0, 0.0], [p, 0.0], [force, 0.0], w, m, t)[0],
             )
         };
-        let (c1, v1) = after(0.0, 0.0, edge, f, t_push);
-        let (c2, v2) = after(c1, v1, stance_edge, 0.0, swing_s);
-        let xi = c2 + v2 / w;
+        let (c1, xi1) = after(0.0, 0.0, edge, f, t_push);
+        let (c2, xi) = after(c1, xi1, stance_edge, 0.0, swing_s);
         let reach = c2 + hip_along + params.stepping.max_reach_m + sole_edge;
         xi <= reach
     };
@@ -186,17 +183,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<SweepReport> {
     if !(args.resolution.is_finite() && args.resolution > 0.0) {
         bail!("--resolution must be a positive number of N·s");
     }
-    let text = match &args.config {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
-        }
-        None => ipc_types::robot::REFERENCE_ROBOT_TOML.to_string(),
-    };
-    let origin = args
-        .config
-        .as_ref()
-        .map(|p| p.display().to_string())
-        .unwrap_or("<embedded reference robot>".into());
+    let (text, origin) = sim::robot_config_text(args.config.as_deref())?;
     let text = sim::apply_controller_overrides(&text, None, args.controller, &args.set)?;
     let robot = RobotConfig::from_toml(&text, &origin)?;
     let params = BalanceParams::from_robot(&robot)?;

@@ -194,7 +194,17 @@ fn ten_thousand_ticks(mpc: bool) {
         let _ = state_notify.notify();
         // controller: newest state, one tick, publish command and telemetry.
         let s = state_sub.read();
-        if tick.step(Some(&s)) {
+        let publish = tick.step(Some(&s));
+        // As the controller's lockstep loop does: the plan of the problem just handed over is
+        // in before the next tick, so the count of solves below does not depend on how fast
+        // this shared machine runs the MPC thread.
+        if let Some(link) = tick.mpc_mut() {
+            let give_up = ipc_types::monotonic_ns() + 5_000_000_000;
+            while !link.caught_up() && ipc_types::monotonic_ns() < give_up {
+                std::thread::yield_now();
+            }
+        }
+        if publish {
             *seq += 1;
             cmd_pub.write(*tick.command(*seq, ipc_types::monotonic_ns()));
             let _ = cmd_notify.notify();
@@ -236,7 +246,10 @@ fn ten_thousand_ticks(mpc: bool) {
     );
     if mpc {
         let t = tick.telemetry_mut();
-        assert!(t.mpc_solves > 500, "the MPC thread answered: {t:?}");
+        // One problem every 10th tick, each answered before the next tick: about 1 020 solves,
+        // and the LQR stood in only until the first plan arrived.
+        assert!(t.mpc_solves >= 1_000, "the MPC thread answered: {t:?}");
+        assert!(t.mpc_fallback_ticks <= 20, "{t:?}");
         // These drivers report the standing posture whatever they are told, so the shift
         // times out into the lift, whose foot "lands" at once; each phase ran.
         assert_eq!(phases_seen, [true, true, false, true], "{t:?}");

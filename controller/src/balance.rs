@@ -37,7 +37,7 @@
 //! Everything the tick touches is allocated in [`BalanceController::new`].
 
 use crate::estimator::{StanceError, StanceEstimator, VelocityFilter};
-use crate::kinematics::{LegAngles, level_rotation, rot_z, yaw_of};
+use crate::kinematics::{LegAngles, level_rotation, rot_x, rot_z, yaw_of};
 use crate::lipm::{Lipm, LipmError, capture_point};
 use crate::lqr::{Lqr, LqrError, dlqr};
 use crate::mpc::{MpcInput, MpcParams, MpcPlan, halfplanes_of};
@@ -556,8 +556,9 @@ impl BalanceTelemetry {
     }
 }
 
-/// Load split between the feet: the weight share `t` of the left foot, from the horizontal CoM
-/// `c` and the ankle projections, `t = ((c − a_R)·(a_L − a_R))/|a_L − a_R|²` clamped to [0, 1]
+/// Load split between the feet: the weight share `t` of the left foot that puts the load-weighted
+/// mean of the ankles nearest to the point `c` (the CoM for struts, the desired CoP for the
+/// knees' share), `t = ((c − a_R)·(a_L − a_R))/|a_L − a_R|²` clamped to [0, 1]
 /// (0.5 if the ankles coincide). allocates: no, blocks: no.
 pub fn load_split(c: [f64; 2], ankle_left: [f64; 2], ankle_right: [f64; 2]) -> f64 {
     let d = [
@@ -569,6 +570,20 @@ pub fn load_split(c: [f64; 2], ankle_left: [f64; 2], ankle_right: [f64; 2]) -> f
         return 0.5;
     }
     (((c[0] - ankle_right[0]) * d[0] + (c[1] - ankle_right[1]) * d[1]) / len2).clamp(0.0, 1.0)
+}
+
+/// The knee torque (N·m) with which a stance leg carries a normal load `normal_n` (N) whose CoP
+/// is at `cop_m` (relative to the CoM, levelled frame, m; its z is the ground's): the ground
+/// force `F = −N·cop/h` points at the CoM, and the massless shank and foot balance about the
+/// knee axis `knee_axis` at `knee_m`, `τ = −k̂·((cop − knee) × F)`. allocates: no, blocks: no.
+pub fn knee_torque_for_load(
+    normal_n: f64,
+    knee_m: &Vector3<f64>,
+    knee_axis: &Vector3<f64>,
+    cop_m: &Vector3<f64>,
+) -> f64 {
+    let force = -cop_m * (normal_n / -cop_m.z);
+    -knee_axis.dot(&(cop_m - knee_m).cross(&force))
 }
 
 /// Ankle torques `(τ_pitch, τ_roll)` (N·m) that put a foot's CoP at offset `d` (m, foot frame)
@@ -640,6 +655,10 @@ const SHIFT_TIMEOUT_S: f64 = 3.0;
 struct Kinematics {
     /// Ankle relative to the CoM, levelled pelvis frame, m.
     ankle: [Vector3<f64>; 2],
+    /// Knee joint relative to the CoM, levelled pelvis frame, m.
+    knee: [Vector3<f64>; 2],
+    /// Unit knee axis, levelled pelvis frame.
+    knee_axis: [Vector3<f64>; 2],
     /// Sole point relative to the CoM, levelled pelvis frame, m.
     sole: [Vector3<f64>; 2],
     /// Foot yaw relative to the pelvis heading, rad.
@@ -678,6 +697,8 @@ pub struct BalanceController {
     steps_taken: u32,
     lift_done: bool,
     last_zmp_est: [f64; 2],
+    /// The left foot's weight share the last double-support command asked the knees for.
+    commanded_share: Option<f64>,
     mpc_state: MpcState,
 }
 
@@ -757,6 +778,7 @@ impl BalanceController {
             steps_taken: 0,
             lift_done: false,
             last_zmp_est: [0.0; 2],
+            commanded_share: None,
             mpc_state: MpcState::default(),
         })
     }
@@ -814,6 +836,7 @@ impl BalanceController {
     pub fn reset(&mut self) {
         self.filter.reset();
         self.observer_primed = false;
+        self.commanded_share = None;
     }
 
     /// One control tick from a hal sample: copies positions, velocities and torques out of it
@@ -879,8 +902,17 @@ impl BalanceController {
             }
         }
         let level = level_rotation(&normal);
+        let knee_axis = Leg::BOTH.map(|leg| {
+            let a = self.estimator.leg_angles(q, leg);
+            level
+                * rot_z(a[JointKind::HipYaw as usize])
+                * rot_x(a[JointKind::HipRoll as usize])
+                * Vector3::y()
+        });
         Kinematics {
             ankle: poses.map(|p| level * p.ankle_m),
+            knee: poses.map(|p| level * p.knee_m),
+            knee_axis,
             sole: poses.map(|p| level * p.sole_m),
             yaw: poses.map(|p| yaw_of(&(level * p.foot_rotation))),
             level,
@@ -1022,33 +1054,32 @@ impl BalanceController {
             VelocitySource::Filter => v_filter,
             VelocitySource::JointVelocities => self.jacobian_velocity(q, qd, contact)?,
         };
-        let loads_share = match self.support {
-            Support::Swing(s) => {
-                if s.leg == Leg::Left {
-                    0.0
-                } else {
-                    1.0
-                }
-            }
-            _ => load_split(c, feet_w[0], feet_w[1]),
+        // The loads the last command shared out (before any, the struts' split by the CoM's
+        // projection), and the CoP the measured ankle torques produce with them.
+        let offsets = Leg::BOTH.map(|leg| {
+            let lj = &self.legs[leg as usize];
+            let f = loaded_cop_offset(
+                tau[lj.index[JointKind::AnklePitch as usize]],
+                tau[lj.index[JointKind::AnkleRoll as usize]],
+                q[lj.index[JointKind::AnkleRoll as usize]],
+            );
+            rot_z(kin.yaw[leg as usize]) * Vector3::new(f[0], f[1], 0.0)
+        });
+        let share = match (contact, self.commanded_share) {
+            ([true, true], Some(t)) => t,
+            ([true, true], None) => load_split(c, feet_w[0], feet_w[1]),
+            ([true, false], _) => 1.0,
+            _ => 0.0,
         };
-        let loads = [
-            loads_share * self.weight_n,
-            (1.0 - loads_share) * self.weight_n,
-        ];
+        let loads = [share * self.weight_n, (1.0 - share) * self.weight_n];
+        let loads_share = loads[0] / self.weight_n;
         let mut zmp_est = [0.0; 2];
         for leg in Leg::BOTH {
             let i = leg as usize;
             if !contact[i] {
                 continue;
             }
-            let lj = &self.legs[i];
-            let f = loaded_cop_offset(
-                tau[lj.index[JointKind::AnklePitch as usize]],
-                tau[lj.index[JointKind::AnkleRoll as usize]],
-                q[lj.index[JointKind::AnkleRoll as usize]],
-            );
-            let w = rot_z(kin.yaw[i]) * Vector3::new(f[0], f[1], 0.0);
+            let w = offsets[i];
             zmp_est[0] += (loads[i] * feet_w[i][0] + w.x) / self.weight_n;
             zmp_est[1] += (loads[i] * feet_w[i][1] + w.y) / self.weight_n;
         }
@@ -1107,9 +1138,11 @@ impl BalanceController {
                     support = start(leg);
                 } else if self.params.stepping.enabled
                     && now - self.last_touchdown_s >= self.params.stepping.settle_s
-                    && self.should_step(c, v, cp_margin)
+                    && cp_margin < self.params.stepping.trigger_margin_m
                 {
-                    support = start(self.swing_leg(xi, double_rest, loads_share));
+                    // Where the capture point goes under the estimated force.
+                    let xi_f = [xi[0] + force_shift[0], xi[1] + force_shift[1]];
+                    support = start(self.swing_leg(xi_f, double_rest, loads_share));
                 }
             }
             Support::Shift { stance, since_s } => {
@@ -1167,7 +1200,9 @@ impl BalanceController {
                     }
                 }
                 let p = self.balance_zmp(c, v, c_ref, v_ref, p_ref);
-                let t = load_split(c, feet_w[0], feet_w[1]);
+                // The legs share the weight so that the CoP can go anywhere in the polygon: the
+                // share puts it at p's projection on the ankle segment, the ankles do the rest.
+                let t = load_split(p, feet_w[0], feet_w[1]);
                 let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
                 (
                     rest,
@@ -1208,6 +1243,7 @@ impl BalanceController {
                 (a, p, a, reach, loads)
             }
         };
+        self.commanded_share = (contact == [true, true]).then_some(loads[0] / self.weight_n);
         let raw = [p_target[0] - split[0], p_target[1] - split[1]];
         let delta = [
             raw[0].clamp(reach[0], reach[1]),
@@ -1296,10 +1332,32 @@ impl BalanceController {
             let d = rot_z(-kin.yaw[i]) * Vector3::new(delta[0], delta[1], 0.0);
             let roll = q[lj.index[JointKind::AnkleRoll as usize]];
             let (tp, tr) = ankle_torques_for_cop([d.x, d.y], loads[i], roll);
+            // The knee carries the leg's share of the weight, its CoP where the ankles put it.
+            let cop_rel = Vector3::new(
+                kin.ankle[i].x + delta[0],
+                kin.ankle[i].y + delta[1],
+                kin.sole[i].z,
+            );
+            let tau_knee =
+                knee_torque_for_load(loads[i], &kin.knee[i], &kin.knee_axis[i], &cop_rel);
             for kind in JointKind::CHAIN {
                 let k = kind as usize;
                 let idx = lj.index[k];
                 out[idx] = match self.params.stance_gains.of(kind) {
+                    // The knee's torque is the leg's load: the feedforward cancels what its PD
+                    // (towards the same posture as the other joints) adds at the measured state.
+                    Some(g) if kind == JointKind::Knee => {
+                        let target = target[k].clamp(lj.min_rad[k], lj.max_rad[k]);
+                        let pd = g.kp_nm_per_rad * (target - q[idx]) - g.kd_nm_s_per_rad * qd[idx];
+                        let cap = lj.torque_limit_nm[k];
+                        JointCommand {
+                            position_rad: target,
+                            velocity_rad_s: 0.0,
+                            kp_nm_per_rad: g.kp_nm_per_rad,
+                            kd_nm_s_per_rad: g.kd_nm_s_per_rad,
+                            torque_ff_nm: (tau_knee - pd).clamp(-cap, cap),
+                        }
+                    }
                     Some(g) => JointCommand {
                         position_rad: if kind == JointKind::HipYaw {
                             0.0
@@ -1398,41 +1456,6 @@ impl BalanceController {
             [0.0; 2]
         };
         [0, 1].map(|i| p_ref[i] - kc * e[i] - kv * ed[i] + smc[i])
-    }
-
-    /// Whether the ankles can no longer stop the CoM: the capture point near the polygon edge,
-    /// or the CoM's stopping point along the ankle line (decelerated at the most the shared CoP
-    /// offset can do) beyond the outer ankle. allocates: no.
-    fn should_step(&self, c: [f64; 2], v: [f64; 2], cp_margin: f64) -> bool {
-        if cp_margin < self.params.stepping.trigger_margin_m {
-            return true;
-        }
-        let [l, r] = self.feet_w;
-        let d = [l[0] - r[0], l[1] - r[1]];
-        let len = d[0].hypot(d[1]);
-        if len < 1e-6 {
-            return false;
-        }
-        let u = [d[0] / len, d[1] / len];
-        let mid = [(l[0] + r[0]) / 2.0, (l[1] + r[1]) / 2.0];
-        let s = (c[0] - mid[0]) * u[0] + (c[1] - mid[1]) * u[1];
-        let sv = v[0] * u[0] + v[1] * u[1];
-        // The offset available against the motion, along u.
-        let [x0, x1, y0, y1] = self.reach;
-        let along = if sv > 0.0 {
-            u[0].abs() * if u[0] > 0.0 { -x0 } else { x1 }
-                + u[1].abs() * if u[1] > 0.0 { -y0 } else { y1 }
-        } else {
-            u[0].abs() * if u[0] > 0.0 { x1 } else { -x0 }
-                + u[1].abs() * if u[1] > 0.0 { y1 } else { -y0 }
-        };
-        let a_max = self.omega_per_s * self.omega_per_s * along.max(1e-3);
-        let stop = s + sv * sv.abs() / (2.0 * a_max);
-        // Past the outer ankle the single-foot LIPM takes over, with the CoP up to the sole
-        // edge less the margin.
-        let sole = self.sole_bounds[0];
-        let beyond = (sole[3].min(-sole[2]) - self.params.cop_margin_m).max(0.0);
-        stop.abs() > len / 2.0 + beyond
     }
 
     /// The leg that steps: the one on the side the capture point moves to, else the less

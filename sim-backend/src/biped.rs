@@ -5,7 +5,8 @@
 //! 1. lets every driver's watchdog run (limp after `limp_timeout_s` without a frame),
 //! 2. applies the MIT law to every stance joint, whose angles come from flat-foot IK of the CoM
 //!    relative to its foot (so stance encoders show where the CoM is),
-//! 3. splits the weight between the feet in contact, turns their ankle torques into per-foot CoPs
+//! 3. splits the weight between the feet in contact by what their knee torques carry (the rest
+//!    by the CoM's projection on the ankle line), turns their ankle torques into per-foot CoPs
 //!    and a total CoP ([`crate::contact`]),
 //! 4. integrates the body exactly with that CoP and the external force ([`crate::lipm`]),
 //! 5. integrates the swing-leg joints with the servo model ([`crate::servo`]),
@@ -395,6 +396,7 @@ impl BipedModel {
                     self.lift_off(leg);
                 } else if in_contact[1 - i]
                     && self.feet[1 - i].in_contact
+                    && self.position_controlled(leg)
                     && self.sole_height_m(&self.commanded_angles(leg), leg)
                         > self.params.lift_off_height_m
                 {
@@ -409,21 +411,50 @@ impl BipedModel {
     /// Loads, per-foot CoPs and the total CoP from the stance joints' torques.
     fn update_contact_forces(&mut self) {
         let ankles = self.feet.map(|f| [f.ankle_m.x, f.ankle_m.y]);
+        let in_contact = self.feet.map(|f| f.in_contact);
+        let c = self.com_world();
+        let torques = Leg::BOTH.map(|leg| AnkleTorque {
+            pitch_nm: self.joints[self.joint(leg, JointKind::AnklePitch)].tau_nm,
+            roll_nm: self.joints[self.joint(leg, JointKind::AnkleRoll)].tau_nm,
+        });
+        let rolls = Leg::BOTH.map(|leg| {
+            self.joints[self.joint(leg, JointKind::AnkleRoll)]
+                .state
+                .q_rad
+        });
+        // What each stance knee carries (only double support needs it).
+        let knee_loads = Leg::BOTH.map(|leg| {
+            let i = leg as usize;
+            if in_contact != [true, true] {
+                return None;
+            }
+            let q = self.leg_angles(leg);
+            let pose = kinematics::forward(&self.geometry, leg, &q);
+            let axis = kinematics::rot_z(q.get(JointKind::HipYaw))
+                * kinematics::rot_x(q.get(JointKind::HipRoll))
+                * Vector3::y();
+            let a = self.feet[i].ankle_m - c;
+            let ground = Vector3::new(a.x, a.y, -self.geometry.com_height_m);
+            let t = torques[i];
+            contact::knee_supported_load(
+                self.joints[self.joint(leg, JointKind::Knee)].tau_nm,
+                &pose.knee_m,
+                &axis,
+                &ground,
+                [t.pitch_nm * rolls[i].cos(), -t.roll_nm],
+            )
+        });
         let loads = contact::normal_loads(
             self.weight_n,
             self.com.pos_m,
             ankles,
-            self.feet.map(|f| f.in_contact),
+            in_contact,
+            knee_loads,
         );
         for leg in Leg::BOTH {
             let i = leg as usize;
-            let torque = AnkleTorque {
-                pitch_nm: self.joints[self.joint(leg, JointKind::AnklePitch)].tau_nm,
-                roll_nm: self.joints[self.joint(leg, JointKind::AnkleRoll)].tau_nm,
-            };
-            let roll = self.joints[self.joint(leg, JointKind::AnkleRoll)]
-                .state
-                .q_rad;
+            let torque = torques[i];
+            let roll = rolls[i];
             self.feet[i].normal_n = loads[i];
             self.feet[i].cop =
                 contact::foot_cop(&self.geometry.sole, leg, ankles[i], torque, roll, loads[i]);
@@ -447,6 +478,20 @@ impl BipedModel {
 
     fn leg_angles(&self, leg: Leg) -> LegAngles {
         LegAngles(self.leg_joints[leg as usize].map(|j| self.joints[j].state.q_rad))
+    }
+
+    /// Whether the leg's hip and knee drivers hold positions (kp > 0): only such a leg can be
+    /// commanded up. A damped or limp leg (kp = 0) goes nowhere its stale targets say.
+    fn position_controlled(&self, leg: Leg) -> bool {
+        [JointKind::HipRoll, JointKind::HipPitch, JointKind::Knee]
+            .iter()
+            .all(|&k| {
+                self.joints[self.joint(leg, k)]
+                    .driver
+                    .command()
+                    .kp_nm_per_rad
+                    > 0.0
+            })
     }
 
     fn commanded_angles(&self, leg: Leg) -> LegAngles {
@@ -735,65 +780,92 @@ mod tests {
         assert_eq!(m.joint_reading(knee).2, 5.0, "drivers still apply commands");
     }
 
+    /// Knee torque that makes a stance leg carry `n` (N) with its CoP at `p` (world, m), by
+    /// virtual work on the forward kinematics (independent of [`contact::knee_supported_load`]):
+    /// turning the knee by δ moves the foot's CoP point by δp, and `τ_k·δ + F·δp = 0` for the
+    /// ground force `F = N·(c − p)/h`.
+    fn knee_torque_by_virtual_work(
+        g: &Geometry,
+        leg: Leg,
+        q: &LegAngles,
+        com: Vector3<f64>,
+        p: [f64; 2],
+        n: f64,
+    ) -> f64 {
+        let pose = forward(g, leg, q);
+        let p_rel = Vector3::new(p[0], p[1], 0.0) - com;
+        let force = -p_rel * (n / g.com_height_m);
+        let eps = 1e-6;
+        let mut q2 = *q;
+        q2.set(JointKind::Knee, q.get(JointKind::Knee) + eps);
+        let pose2 = forward(g, leg, &q2);
+        let p_body = pose.foot_rotation.transpose() * (p_rel - pose.ankle_m);
+        let moved = pose2.ankle_m + pose2.foot_rotation * p_body;
+        -force.dot(&((moved - p_rel) / eps))
+    }
+
     #[test]
-    fn constant_ankle_torque_gives_the_predicted_cop_and_acceleration() {
+    fn knee_and_ankle_torques_give_the_predicted_loads_cops_and_acceleration() {
         let r = robot();
         let g = &r.geometry;
         let (m_kg, grav, w) = (g.mass_kg, g.gravity_m_s2, g.omega());
-        let c0 = [0.0, 0.03];
+        let weight = m_kg * grav;
+        let c0 = [0.01, 0.03];
+        let com = Vector3::new(c0[0], c0[1], g.com_height_m);
         let mut m = model(c0);
-        let (tau_pitch, tau_roll_left) = (20.0, 3.0);
-        for leg in Leg::BOTH {
-            m.set_command(
-                ankle_joint(&r, leg, JointKind::AnklePitch),
-                torque(tau_pitch),
-            );
-        }
-        m.set_command(
-            ankle_joint(&r, Leg::Left, JointKind::AnkleRoll),
-            torque(tau_roll_left),
-        );
-        let h = 0.5e-3;
-        m.step(h, [0.0; 2]).unwrap();
-        let t = m.truth();
-
-        // Independently: split, ankle roll from the leg geometry, CoP from the moment balance.
-        let share_left = (c0[1] + 0.1) / 0.2;
-        let n = [share_left * m_kg * grav, (1.0 - share_left) * m_kg * grav];
+        // Chosen independently of the CoM's position: 35 % left, and CoPs off each ankle.
+        let n = [0.35 * weight, 0.65 * weight];
+        let d = [[0.06, -0.02], [0.03, 0.03]];
         let mut p = [0.0; 2];
         for leg in Leg::BOTH {
             let i = leg as usize;
-            let ankle_y = leg.side() * g.hip_width_m / 2.0;
-            let dy_leg = ankle_y - (c0[1] + leg.side() * g.hip_width_m / 2.0);
-            let dz_leg = g.ankle_height_m - (g.com_height_m - g.com_above_hip_m);
-            let q_roll = -dy_leg.atan2(-dz_leg);
-            let roll_torque = if leg == Leg::Left { tau_roll_left } else { 0.0 };
-            let foot = [
-                tau_pitch * q_roll.cos() / n[i],
-                ankle_y - roll_torque / n[i],
-            ];
-            assert!(
-                (t.feet[i].cop_m[0] - foot[0]).abs() < 1e-12
-                    && (t.feet[i].cop_m[1] - foot[1]).abs() < 1e-12,
-                "{leg:?}: {:?} vs {foot:?}",
-                t.feet[i].cop_m
+            let ankle = Vector3::new(0.0, leg.side() * g.hip_width_m / 2.0, g.ankle_height_m);
+            let q = flat_foot_ik(g, leg, &(ankle - com)).unwrap();
+            let q_roll = q.get(JointKind::AnkleRoll);
+            let foot = [ankle.x + d[i][0], ankle.y + d[i][1]];
+            m.set_command(
+                ankle_joint(&r, leg, JointKind::AnklePitch),
+                torque(n[i] * d[i][0] / q_roll.cos()),
             );
-            assert!((t.feet[i].normal_force_n - n[i]).abs() < 1e-9);
+            m.set_command(
+                ankle_joint(&r, leg, JointKind::AnkleRoll),
+                torque(-n[i] * d[i][1]),
+            );
+            m.set_command(
+                ankle_joint(&r, leg, JointKind::Knee),
+                torque(knee_torque_by_virtual_work(g, leg, &q, com, foot, n[i])),
+            );
             for k in 0..2 {
-                p[k] += n[i] * foot[k] / (m_kg * grav);
+                p[k] += n[i] * foot[k] / weight;
             }
         }
+        let h = 0.5e-3;
+        m.step(h, [0.0; 2]).unwrap();
+        let t = m.truth();
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            assert!(
+                (t.feet[i].normal_force_n - n[i]).abs() < 1e-3,
+                "{leg:?}: {} N for {} N",
+                t.feet[i].normal_force_n,
+                n[i]
+            );
+        }
         assert!(
-            (t.cop_m[0] - p[0]).abs() < 1e-12 && (t.cop_m[1] - p[1]).abs() < 1e-12,
+            (t.cop_m[0] - p[0]).abs() < 1e-6 && (t.cop_m[1] - p[1]).abs() < 1e-6,
             "{:?} vs {p:?}",
             t.cop_m
         );
-        assert!(p[0] > 0.05, "the pitch torque moved the CoP forward");
+        // Far from where a split by the CoM's projection (65 % left here) would have put it.
+        let share = (c0[1] + g.hip_width_m / 2.0) / g.hip_width_m;
+        let projected = share * (g.hip_width_m / 2.0 + d[0][1])
+            + (1.0 - share) * (-g.hip_width_m / 2.0 + d[1][1]);
+        assert!((p[1] - projected).abs() > 0.04, "{p:?} vs {projected}");
         for k in 0..2 {
             let a = w * w * (c0[k] - p[k]);
             let measured = t.com_vel_m_s[k] / h;
             assert!(
-                (measured - a).abs() < 1e-5 * a.abs(),
+                (measured - a).abs() < 1e-4 * a.abs(),
                 "axis {k}: {measured} vs {a}"
             );
         }
@@ -960,7 +1032,9 @@ mod tests {
 
         let down = leg_target(g, Leg::Right, c0, 0.05, -0.02);
         let mut steps = 0;
+        let mut com_before_landing = m.truth().com_m;
         while !m.truth().feet[1].in_contact {
+            com_before_landing = m.truth().com_m;
             command(&mut m, &down);
             m.step(DT, [0.0; 2]).unwrap();
             steps += 1;
@@ -975,9 +1049,11 @@ mod tests {
             "{:?}",
             t.feet[1]
         );
-        // Throughout, the CoM stood over the stance ankle with zero torque: it has not moved.
+        // Until the landing, the CoM stood over the stance ankle with zero torque: it has not
+        // moved. (From the landing on, the leg pressing into the ground takes load by its knee.)
+        let c = com_before_landing;
         assert!(
-            (t.com_m[0] - c0[0]).abs() < 1e-12 && (t.com_m[1] - c0[1]).abs() < 1e-12,
+            (c[0] - c0[0]).abs() < 1e-12 && (c[1] - c0[1]).abs() < 1e-12,
             "{t:?}"
         );
         assert!(!t.fell);
@@ -1037,18 +1113,35 @@ mod tests {
     }
 
     #[test]
+    fn a_damped_leg_with_stale_raised_targets_stays_on_the_ground() {
+        // The hal's damping (kp = 0) keeps whatever target the frame carries: not a lift.
+        let r = robot();
+        let g = &r.geometry;
+        let mut m = model([0.0, 0.0]);
+        let up = leg_target(g, Leg::Right, [0.0, 0.0], 0.0, 0.05);
+        for _ in 0..50 {
+            for (k, &j) in r.leg_joints[Leg::Right as usize].iter().enumerate() {
+                m.set_command(j, hold(up.0[k], 0.0, 2.0));
+            }
+            m.step(DT, [0.0; 2]).unwrap();
+        }
+        assert!(m.truth().feet[1].in_contact, "{:?}", m.truth());
+    }
+
+    #[test]
     fn foot_that_lifted_off_lands_only_after_rising_so_contact_does_not_flicker() {
         let r = robot();
         let g = &r.geometry;
         let c0 = [0.0, g.hip_width_m / 2.0];
         let mut m = model(c0);
-        // Commanded up, but with no gains: the foot is let go and nothing raises it.
+        // Commanded up for one period, then let go (no gains): nothing raises the foot.
         let up = leg_target(g, Leg::Right, c0, 0.0, 0.05);
         let mut changes = 0;
         let mut was = true;
-        for _ in 0..100 {
+        for n in 0..100 {
+            let kp = if n == 0 { 100.0 } else { 0.0 };
             for (k, &j) in r.leg_joints[Leg::Right as usize].iter().enumerate() {
-                m.set_command(j, hold(up.0[k], 0.0, 0.0));
+                m.set_command(j, hold(up.0[k], kp, 0.0));
             }
             m.step(DT, [0.0; 2]).unwrap();
             let now = m.truth().feet[1].in_contact;

@@ -9,8 +9,17 @@
 //! ankle, hence `dx = τ_pitch·cos(q_ankle_roll)/N`, `dy = −τ_roll/N`. A CoP beyond the sole is
 //! clamped to its edge (the foot would start to tip). Feet keep yaw 0 in stance, so soles are
 //! axis-aligned rectangles ([`Sole::bounds`]).
+//!
+//! How the weight divides between two feet in contact is decided by the legs, not by the LIPM
+//! (which only fixes the total, `m·g`, and makes every ground force point at the CoM): a foot's
+//! force `Fᵢ = Nᵢ·(c − pᵢ)/h` must be balanced about the knee by the knee torque, so the knee
+//! torque says what load the leg carries ([`knee_supported_load`]). [`normal_loads`] gives each
+//! leg what its knee carries and shares the rest, if the knees carry less than the weight, by
+//! the CoM's projection on the line between the ankles (the legs then act as struts); knees
+//! that push more than the weight are scaled down (the LIPM keeps its height).
 
 use ipc_types::robot::{Leg, Sole};
+use nalgebra::Vector3;
 
 /// Ankle joint torques of one foot, N·m (the joint torques, acting on the foot).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -80,19 +89,60 @@ pub fn left_share(
     ((rel[0] * d[0] + rel[1] * d[1]) / len2).clamp(0.0, 1.0)
 }
 
-/// Normal loads `[left, right]`, N, for a body of weight `weight_n` (N): split by [`left_share`]
-/// when both feet are in contact, all on the one in contact, none when neither is.
+/// The normal load (N) a stance leg's knee torque `tau_knee_nm` (N·m, acting on the shank)
+/// balances, given the knee joint `knee_m` and its unit axis `knee_axis` (pelvis frame: origin
+/// at the CoM, m), the ground point under the ankle `ankle_ground_m` (pelvis frame, m, so its
+/// z is `−h`) and the load-weighted CoP offset `loaded_offset` (`N·d`, N·m, world x, y) the ankle
+/// torques make.
+///
+/// The ground force on the foot acts at `p = a + d` along `c − p`: `F = −N·p/h`. The massless
+/// shank and foot balance about the knee axis, `τ_k + k̂·((p − knee) × F) = 0`, so
+/// `τ_k = −k̂·(knee × (N·a + N·d))/h`, linear in `N`. `None` when the knee has no lever on the
+/// load (the leg stretched through the CoP). Negative loads (a knee pulling) are returned as
+/// they are; [`normal_loads`] clamps them. allocates: no, blocks: no.
+pub fn knee_supported_load(
+    tau_knee_nm: f64,
+    knee_m: &Vector3<f64>,
+    knee_axis: &Vector3<f64>,
+    ankle_ground_m: &Vector3<f64>,
+    loaded_offset: [f64; 2],
+) -> Option<f64> {
+    let h = -ankle_ground_m.z;
+    if h <= 0.0 {
+        return None;
+    }
+    let per_newton = -knee_axis.dot(&knee_m.cross(ankle_ground_m)) / h;
+    let m = Vector3::new(loaded_offset[0], loaded_offset[1], 0.0);
+    let offset_torque = -knee_axis.dot(&knee_m.cross(&m)) / h;
+    if per_newton.abs() < 1e-6 {
+        return None;
+    }
+    let n = (tau_knee_nm - offset_torque) / per_newton;
+    n.is_finite().then_some(n)
+}
+
+/// Normal loads `[left, right]`, N, for a body of weight `weight_n` (N). In double support each
+/// leg carries what its knee does (`knee_loads_n`, from [`knee_supported_load`]; negative or
+/// `None` is nothing), scaled down to the weight if the knees carry more; what they carry less
+/// is shared by [`left_share`]. All on the one foot in contact, none when neither is.
 /// `ankles_xy_m` is indexed by `Leg as usize`. allocates: no, blocks: no.
 pub fn normal_loads(
     weight_n: f64,
     com_xy_m: [f64; 2],
     ankles_xy_m: [[f64; 2]; 2],
     in_contact: [bool; 2],
+    knee_loads_n: [Option<f64>; 2],
 ) -> [f64; 2] {
     match in_contact {
         [true, true] => {
+            let k = knee_loads_n.map(|n| n.unwrap_or(0.0).max(0.0));
+            let carried = k[0] + k[1];
+            if carried >= weight_n {
+                return k.map(|n| n * weight_n / carried);
+            }
             let t = left_share(com_xy_m, ankles_xy_m[0], ankles_xy_m[1]);
-            [t * weight_n, (1.0 - t) * weight_n]
+            let rest = weight_n - carried;
+            [k[0] + t * rest, k[1] + (1.0 - t) * rest]
         }
         [true, false] => [weight_n, 0.0],
         [false, true] => [0.0, weight_n],
@@ -138,6 +188,7 @@ mod tests {
     }
 
     const ANKLE: [f64; 2] = [0.3, -0.1];
+    const NO_KNEES: [Option<f64>; 2] = [None, None];
 
     #[test]
     fn zero_ankle_torque_puts_the_cop_at_the_ankle_projection() {
@@ -266,13 +317,13 @@ mod tests {
     fn load_splits_by_the_com_projection_on_the_ankle_line() {
         let (l, r) = ([0.0, 0.1], [0.0, -0.1]);
         let w = 686.7;
-        assert_eq!(normal_loads(w, l, [l, r], [true, true]), [w, 0.0]);
+        assert_eq!(normal_loads(w, l, [l, r], [true, true], NO_KNEES), [w, 0.0]);
         assert_eq!(
-            normal_loads(w, [0.05, 0.0], [l, r], [true, true]),
+            normal_loads(w, [0.05, 0.0], [l, r], [true, true], NO_KNEES),
             [w / 2.0, w / 2.0]
         );
         assert_eq!(
-            normal_loads(w, [0.0, -0.3], [l, r], [true, true]),
+            normal_loads(w, [0.0, -0.3], [l, r], [true, true], NO_KNEES),
             [0.0, w],
             "clamped beyond the right ankle"
         );
@@ -288,15 +339,15 @@ mod tests {
     fn single_support_carries_the_whole_weight_and_flight_carries_none() {
         let a = [[0.0, 0.1], [0.0, -0.1]];
         assert_eq!(
-            normal_loads(700.0, [0.0, -0.1], a, [true, false]),
+            normal_loads(700.0, [0.0, -0.1], a, [true, false], NO_KNEES),
             [700.0, 0.0]
         );
         assert_eq!(
-            normal_loads(700.0, [0.0, 0.1], a, [false, true]),
+            normal_loads(700.0, [0.0, 0.1], a, [false, true], NO_KNEES),
             [0.0, 700.0]
         );
         assert_eq!(
-            normal_loads(700.0, [0.0, 0.0], a, [false, false]),
+            normal_loads(700.0, [0.0, 0.0], a, [false, false], NO_KNEES),
             [0.0, 0.0]
         );
     }
@@ -333,6 +384,99 @@ mod tests {
             r[0],
             [ANKLE[0] - s.back_m, ANKLE[1] - s.outer_m],
             "right foot: −y is outer"
+        );
+    }
+
+    #[test]
+    fn knee_loads_decide_the_split_the_rest_goes_by_projection_and_excess_is_scaled() {
+        let (l, r) = ([0.0, 0.1], [0.0, -0.1]);
+        let w = 700.0;
+        // The knees carry the whole weight 70/30 with the CoM in the middle.
+        let n = normal_loads(
+            w,
+            [0.0, 0.0],
+            [l, r],
+            [true, true],
+            [Some(490.0), Some(210.0)],
+        );
+        assert!(
+            (n[0] - 490.0).abs() < 1e-12 && (n[1] - 210.0).abs() < 1e-12,
+            "{n:?}"
+        );
+        // They carry 300 N: the other 400 N splits by the CoM's projection (3/4 left).
+        let n = normal_loads(
+            w,
+            [0.0, 0.05],
+            [l, r],
+            [true, true],
+            [Some(0.0), Some(300.0)],
+        );
+        assert!(
+            (n[0] - 300.0).abs() < 1e-12 && (n[1] - 400.0).abs() < 1e-12,
+            "{n:?}"
+        );
+        // A knee that pulls carries nothing; knees pushing more than the weight scale down.
+        let n = normal_loads(
+            w,
+            [0.0, 0.0],
+            [l, r],
+            [true, true],
+            [Some(-50.0), Some(1400.0)],
+        );
+        assert_eq!(n, [0.0, w]);
+        // Stance-only: one foot in contact carries everything whatever its knee does.
+        let n = normal_loads(
+            w,
+            [0.0, 0.0],
+            [l, r],
+            [true, false],
+            [Some(10.0), Some(600.0)],
+        );
+        assert_eq!(n, [w, 0.0]);
+    }
+
+    /// The knee torque a load needs, by virtual work on the plant's own forward kinematics
+    /// (independent of the cross-product formula): rotating the knee by δ with the other joints
+    /// fixed moves the CoP point of the foot by δp, and `τ_k·δ + F·δp = 0`.
+    #[test]
+    fn knee_supported_load_inverts_the_virtual_work_of_the_ground_force() {
+        use crate::kinematics::{self, LegAngles};
+        use ipc_types::robot::JointKind;
+        let g = RobotConfig::reference().geometry;
+        let h = g.com_height_m;
+        for (leg, com_xy, d, n) in [
+            (Leg::Left, [0.02, -0.03], [0.05, 0.01], 420.0),
+            (Leg::Right, [-0.04, 0.06], [-0.03, -0.02], 150.0),
+            (Leg::Left, [0.1, 0.0], [0.12, 0.04], 686.7),
+        ] {
+            let ankle_w = Vector3::new(0.0, leg.side() * g.hip_width_m / 2.0, g.ankle_height_m);
+            let rel = ankle_w - Vector3::new(com_xy[0], com_xy[1], h);
+            let q = kinematics::flat_foot_ik(&g, leg, &rel).unwrap();
+            let pose = kinematics::forward(&g, leg, &q);
+            let ground = Vector3::new(rel.x, rel.y, -h);
+            let p = ground + Vector3::new(d[0], d[1], 0.0);
+            let force = -p * (n / h);
+            let eps = 1e-6;
+            let mut q2: LegAngles = q;
+            q2.set(JointKind::Knee, q.get(JointKind::Knee) + eps);
+            let pose2 = kinematics::forward(&g, leg, &q2);
+            let p_body = pose.foot_rotation.transpose() * (p - pose.ankle_m);
+            let p2 = pose2.ankle_m + pose2.foot_rotation * p_body;
+            let tau_k = -force.dot(&((p2 - p) / eps));
+            let r_hip = kinematics::rot_z(q.get(JointKind::HipYaw))
+                * kinematics::rot_x(q.get(JointKind::HipRoll));
+            let axis = r_hip * Vector3::y();
+            let got =
+                knee_supported_load(tau_k, &pose.knee_m, &axis, &ground, [n * d[0], n * d[1]])
+                    .unwrap();
+            assert!((got - n).abs() < 1e-4 * n, "{leg:?}: {got} N for {n} N");
+        }
+        // A leg whose knee has no lever (straight through the CoP) says nothing.
+        let ground = Vector3::new(0.0, 0.0, -h);
+        let knee = Vector3::new(0.0, 0.0, -0.4);
+        assert_eq!(
+            knee_supported_load(5.0, &knee, &Vector3::y(), &ground, [0.0; 2]),
+            None
         );
     }
 }

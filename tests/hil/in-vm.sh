@@ -1,6 +1,6 @@
 # Hardware-in-the-loop run, executed inside scripts/vcan-vm (real SocketCAN vcan0..3).
 # Writes under $KEEL_OUT: report.json (stand + 50 N push), can.log (candump -L of every bus
-# during that run), flood.json (a run while cangen floods vcan1 with random frames),
+# during that run), flood.json (a run while cangen floods vcan1 with junk frames),
 # busdown.json (a run during which vcan1 goes down for a while and comes back).
 set -u
 out=${KEEL_OUT:?}
@@ -20,7 +20,10 @@ wait "$dump" 2>/dev/null
 cp "$scratch/report.json" "$scratch/can.log" "$out/"
 [ "$status" -eq 0 ] || { echo "keel sim failed ($status)" >&2; exit "$status"; }
 
-cangen vcan1 -g 0.5 -I r -L r -D r &
+# Junk on an id no motor or host uses (0x7E0; motor ids are at most 0xFF): random length and
+# data. Random ids would sometimes hit a motor, and the MIT protocol has no way to tell such a
+# frame from a real command: the driver would obey it for a period, which is not the hal's to stop.
+cangen vcan1 -g 0.5 -I 7E0 -L r -D r &
 flood=$!
 keel sim --lockstep --duration 5 --bus socketcan --json --instance hil2 > "$out/flood.json"
 status=$?

@@ -35,11 +35,16 @@ fn ctrl_c_stops_all_children_and_prints_the_summary() {
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_secs(2));
-    assert_eq!(
-        children_of_instance(&instance),
-        3,
-        "plant, hal and controller should be running"
-    );
+    let running = children_of_instance(&instance);
+    if running != 3 {
+        let mut child = child;
+        let _ = child.kill();
+        let out = child.wait_with_output().unwrap();
+        panic!(
+            "plant, hal and controller should be running, found {running}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let t0 = Instant::now();
     let out = child.wait_with_output().unwrap();

@@ -11,8 +11,10 @@
 //!   (`stepping.swing_time_s`) the CoP can only be on the stance sole, at its `h(u)`; the foot
 //!   lands with its ankle `stepping.max_reach_m` beyond the swing hip's ground projection at
 //!   touchdown (the CoM then from the LIPM), and the capture point at touchdown must lie within
-//!   that sole's `h(u)`. The largest such impulse is found by bisection on this closed-form
-//!   condition.
+//!   that sole's `h(u)`; the stance leg must still reach its foot then (its hip has moved with
+//!   the CoM, which must stay within `√(L² − Δz²)` of where it started, `L` the leg length and
+//!   `Δz` the hip's height above the ankle). The largest such impulse is found by bisection on
+//!   this closed-form condition.
 //!
 //! Both are idealisations (one axis, instantaneous load transfer, no trigger delay); the
 //! sweep's survivable impulse is what the whole stack achieves.
@@ -133,6 +135,9 @@ fn analytic_limits(
     );
     let hip_along = half * u[1].abs();
     let swing_s = params.stepping.swing_time_s;
+    let drop = g.com_height_m - g.com_above_hip_m - g.ankle_height_m;
+    let leg = g.thigh_length_m + g.shank_length_m;
+    let stance_reach = (leg * leg - drop * drop).max(0.0).sqrt();
     let captured = |j: f64| {
         let f = j / t_push;
         // 1-D LIPM along u (the stepping module's analytic predictions, on one axis).
@@ -146,7 +151,9 @@ fn analytic_limits(
         let (c1, xi1) = after(0.0, 0.0, edge, f, t_push);
         let (c2, xi) = after(c1, xi1, stance_edge, 0.0, swing_s);
         let reach = c2 + hip_along + params.stepping.max_reach_m + sole_edge;
-        xi <= reach
+        // The stance leg must still hold the body up when the foot lands: its hip (over its
+        // ankle at the start) has moved with the CoM, c₂ along u, within the leg's reach.
+        xi <= reach && c2 <= stance_reach
     };
     let (mut lo, mut hi) = (0.0, 1.0);
     while captured(hi) && hi < 1e4 {
@@ -323,6 +330,23 @@ mod tests {
             "{fwd_ankle} vs {j0}"
         );
         assert!(fwd_step > 1.5 * fwd_ankle, "{fwd_step} vs {fwd_ankle}");
+    }
+
+    #[test]
+    fn one_step_limit_is_capped_by_the_stance_legs_reach() {
+        // Forward, the reference robot's stance leg runs out of reach before the step's reach
+        // binds: longer legs raise the limit, a longer step alone does not.
+        let robot = RobotConfig::reference();
+        let params = BalanceParams::from_robot(&robot).unwrap();
+        let (_, base) = analytic_limits(&robot, &params, [1.0, 0.0], 0.1);
+        let mut longer = robot.clone();
+        longer.geometry.shank_length_m += 0.02;
+        let (_, long_legs) = analytic_limits(&longer, &params, [1.0, 0.0], 0.1);
+        let mut far = params.clone();
+        far.stepping.max_reach_m += 0.05;
+        let (_, long_step) = analytic_limits(&robot, &far, [1.0, 0.0], 0.1);
+        assert!(long_legs > base + 1.0, "{long_legs} vs {base}");
+        assert!((long_step - base).abs() < 1e-9, "{long_step} vs {base}");
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! Balance controller tests against a LIPM plant written here: the CoP is the one the
+//! Balance controller tests against a LIPM plant written here: the loads are what the knee
+//! torques balance (by virtual work on the forward kinematics), the CoP is the one the
 //! commanded ankle torques produce by the torque ↔ CoP relations, the joint angles are the
 //! inverse kinematics of the upright pelvis over fixed feet.
 
@@ -64,29 +65,84 @@ impl Plant {
         (q, qd)
     }
 
-    fn loads(&self) -> [f64; 2] {
+    /// The knee torque the drivers apply under `cmd` (the MIT law at the plant's state).
+    fn knee_torque(&self, cmd: &[JointCommand], q: &[f64], qd: &[f64], leg: Leg) -> f64 {
+        let i = self.robot.joint_index(leg, JointKind::Knee);
+        let c = &cmd[i];
+        c.torque_ff_nm
+            + c.kp_nm_per_rad * (c.position_rad - q[i])
+            + c.kd_nm_s_per_rad * (c.velocity_rad_s - qd[i])
+    }
+
+    /// The load-weighted CoP offsets `N·d` (N·m) the commanded ankle torques make.
+    fn loaded_offsets(&self, cmd: &[JointCommand], q: &[f64]) -> [[f64; 2]; 2] {
+        Leg::BOTH.map(|leg| {
+            let tp = cmd[self.robot.joint_index(leg, JointKind::AnklePitch)].torque_ff_nm;
+            let tr = cmd[self.robot.joint_index(leg, JointKind::AnkleRoll)].torque_ff_nm;
+            let roll = q[self.robot.joint_index(leg, JointKind::AnkleRoll)];
+            [tp * roll.cos(), -tr]
+        })
+    }
+
+    /// The knee torque that balances a load `n` (N) on `leg` whose load-weighted CoP offset is
+    /// `m` (N·m), by virtual work on the forward kinematics: turning the knee by δ moves the
+    /// foot's CoP point by δp, and `τ·δ + F·δp = 0` for `F = N·(c − p)/h`.
+    fn knee_torque_by_virtual_work(&self, q: &[f64], leg: Leg, n: f64, m: [f64; 2]) -> f64 {
+        let h = self.robot.geometry.com_height_m;
+        let mut a = [0.0; 6];
+        for kind in JointKind::CHAIN {
+            a[kind as usize] = q[self.robot.joint_index(leg, kind)];
+        }
+        let pose = self.legs.forward(leg, &a);
+        let [x, y] = self.ankles[leg as usize];
+        let p = Vector3::new(x - self.c[0] + m[0] / n, y - self.c[1] + m[1] / n, -h);
+        let force = -p * (n / h);
+        let eps = 1e-6;
+        a[JointKind::Knee as usize] += eps;
+        let moved = self.legs.forward(leg, &a);
+        let on_foot = pose.foot_rotation.transpose() * (p - pose.ankle_m);
+        let p2 = moved.ankle_m + moved.foot_rotation * on_foot;
+        -force.dot(&((p2 - p) / eps))
+    }
+
+    /// Loads: each knee carries what its torque balances (affine in the load, so two virtual
+    /// work evaluations solve it), scaled to the weight if more; the rest by the CoM's
+    /// projection on the ankle line.
+    fn loads(&self, cmd: &[JointCommand], q: &[f64], qd: &[f64]) -> [f64; 2] {
         let g = &self.robot.geometry;
+        let w = g.mass_kg * g.gravity_m_s2;
+        let m = self.loaded_offsets(cmd, q);
+        let k = Leg::BOTH.map(|leg| {
+            let i = leg as usize;
+            let tau = self.knee_torque(cmd, q, qd, leg);
+            let (n0, n1) = (100.0, 500.0);
+            let t0 = self.knee_torque_by_virtual_work(q, leg, n0, m[i]);
+            let t1 = self.knee_torque_by_virtual_work(q, leg, n1, m[i]);
+            (n0 + (tau - t0) * (n1 - n0) / (t1 - t0)).max(0.0)
+        });
+        let carried = k[0] + k[1];
+        if carried >= w {
+            return k.map(|n| n * w / carried);
+        }
         let (l, r) = (self.ankles[0], self.ankles[1]);
         let d = [l[0] - r[0], l[1] - r[1]];
         let t = (((self.c[0] - r[0]) * d[0] + (self.c[1] - r[1]) * d[1])
             / (d[0] * d[0] + d[1] * d[1]))
             .clamp(0.0, 1.0);
-        let w = g.mass_kg * g.gravity_m_s2;
-        [t * w, (1.0 - t) * w]
+        [k[0] + t * (w - carried), k[1] + (1.0 - t) * (w - carried)]
     }
 
     /// Per-foot CoP offsets from the ankle the commanded torques produce, m.
-    fn foot_cops(&self, cmd: &[JointCommand], q: &[f64]) -> [[f64; 2]; 2] {
-        let loads = self.loads();
+    fn foot_cops(&self, cmd: &[JointCommand], q: &[f64], qd: &[f64]) -> [[f64; 2]; 2] {
+        let loads = self.loads(cmd, q, qd);
+        let m = self.loaded_offsets(cmd, q);
         Leg::BOTH.map(|leg| {
             let n = loads[leg as usize];
             if n <= 0.0 {
                 return [0.0, 0.0];
             }
-            let tp = cmd[self.robot.joint_index(leg, JointKind::AnklePitch)].torque_ff_nm;
-            let tr = cmd[self.robot.joint_index(leg, JointKind::AnkleRoll)].torque_ff_nm;
-            let roll = q[self.robot.joint_index(leg, JointKind::AnkleRoll)];
-            [tp * roll.cos() / n, -tr / n]
+            let [mx, my] = m[leg as usize];
+            [mx / n, my / n]
         })
     }
 
@@ -94,8 +150,13 @@ impl Plant {
     /// the total CoP.
     fn step(&mut self, cmd: &[JointCommand], q: &[f64], force: [f64; 2], dt: f64) -> [f64; 2] {
         let g = &self.robot.geometry;
-        let loads = self.loads();
-        let d = self.foot_cops(cmd, q);
+        let (_, qd) = self.joint_state();
+        let loads = self.loads(cmd, q, &qd);
+        let d = self.foot_cops(cmd, q, &qd);
+        for leg in Leg::BOTH {
+            self.tau[self.robot.joint_index(leg, JointKind::Knee)] =
+                self.knee_torque(cmd, q, &qd, leg);
+        }
         let total = loads[0] + loads[1];
         let cop = [0, 1].map(|i| {
             (loads[0] * (self.ankles[0][i] + d[0][i]) + loads[1] * (self.ankles[1][i] + d[1][i]))
@@ -174,7 +235,7 @@ fn push_run(params: &BalanceParams, axis: usize, force_n: f64, duration_s: f64) 
         }
         run.min_zmp_margin_m = run.min_zmp_margin_m.min(tel.zmp_margin_m);
         run.saturated_ticks += tel.cop_saturated as usize;
-        let d = plant.foot_cops(&cmd, &q);
+        let d = plant.foot_cops(&cmd, &q, &qd);
         for leg in 0..2 {
             let [x0, x1, y0, y1] = bounds[leg];
             let [dx, dy] = d[leg];
@@ -283,14 +344,15 @@ fn commanded_cop_stays_inside_both_soles_less_the_margin_under_a_saturating_push
             r.saturated_ticks > 0,
             "the push must saturate the CoP: {r:?}"
         );
+        // (Within 1 µm: the plant's loads come from the knee torques applied at its own state.)
         assert!(
-            r.min_sole_margin_m >= params.cop_margin_m - 1e-9,
+            r.min_sole_margin_m >= params.cop_margin_m - 1e-6,
             "axis {axis} {f} N: {r:?}"
         );
     }
     // And during the ordinary push.
     let r = push_run(&params, 1, 50.0, 0.1);
-    assert!(r.min_sole_margin_m >= params.cop_margin_m - 1e-9, "{r:?}");
+    assert!(r.min_sole_margin_m >= params.cop_margin_m - 1e-6, "{r:?}");
 }
 
 #[test]
@@ -312,7 +374,15 @@ fn estimated_zmp_equals_the_desired_one_when_the_torques_are_applied_exactly() {
     let (q, qd) = plant.joint_state();
     let mut cmd = vec![JointCommand::default(); 12];
     let first = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
-    let tau: Vec<f64> = cmd.iter().map(|c| c.torque_ff_nm).collect();
+    // The torques the drivers apply: the MIT law at this state.
+    let tau: Vec<f64> = (0..12)
+        .map(|i| {
+            let c = &cmd[i];
+            c.torque_ff_nm
+                + c.kp_nm_per_rad * (c.position_rad - q[i])
+                + c.kd_nm_s_per_rad * (c.velocity_rad_s - qd[i])
+        })
+        .collect();
     let second = ctl.tick(&q, &qd, &tau, DT, &mut cmd).unwrap();
     for i in 0..2 {
         assert!(
@@ -320,7 +390,7 @@ fn estimated_zmp_equals_the_desired_one_when_the_torques_are_applied_exactly() {
             "{first:?} / {second:?}"
         );
     }
-    // With zero torque the estimate is the load-split point itself.
+    // With zero torque (no knee carries anything) the estimate is the strut split point.
     assert!(
         (first.zmp_estimated_m[1] - (-0.02)).abs() < 1e-9,
         "{first:?}"
@@ -376,7 +446,7 @@ fn rest_offset_moves_the_equilibrium_of_com_and_zmp() {
 }
 
 #[test]
-fn stance_joints_hold_the_rest_posture_and_ankles_are_pure_torque() {
+fn stance_joints_hold_the_rest_posture_ankles_are_pure_torque_and_knees_carry_the_load() {
     let params = BalanceParams::default();
     let (robot, mut ctl, mut plant) = reference_controller(&params);
     let rest_q = plant.angles_at([0.0, 0.0]);
@@ -404,7 +474,12 @@ fn stance_joints_hold_the_rest_posture_and_ankles_are_pure_torque() {
                         (c.kp_nm_per_rad, c.kd_nm_s_per_rad),
                         (g.kp_nm_per_rad, g.kd_nm_s_per_rad)
                     );
-                    assert_eq!((c.velocity_rad_s, c.torque_ff_nm), (0.0, 0.0));
+                    assert_eq!(c.velocity_rad_s, 0.0);
+                    // The knee's feedforward carries the load (checked by virtual work in
+                    // `loads_and_ankle_torques_put_the_cop_where_desired…`).
+                    if kind != JointKind::Knee {
+                        assert_eq!(c.torque_ff_nm, 0.0, "{leg:?} {kind:?}");
+                    }
                 }
                 None => {
                     assert_eq!(
@@ -442,31 +517,74 @@ fn stance_joints_hold_the_rest_posture_and_ankles_are_pure_torque() {
 }
 
 #[test]
-fn ankle_torques_realise_the_shared_cop_offset_scaled_by_each_load() {
+fn loads_and_ankle_torques_put_the_cop_where_desired_and_the_knees_carry_the_loads() {
     let (robot, mut ctl, mut plant) = reference_controller(&BalanceParams::default());
     plant.c = [0.01, 0.03];
     let (q, qd) = plant.joint_state();
     let mut cmd = vec![JointCommand::default(); 12];
     let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
     let g = &robot.geometry;
-    // t = (c − a_R)·(a_L − a_R)/|a_L − a_R|² = (0.03 + 0.1)/0.2.
-    let t = 0.13 / 0.2;
-    assert!((tel.load_left - t).abs() < 1e-9, "{tel:?}");
-    let split = [0.0, 0.03];
-    let delta = [
-        tel.zmp_desired_m[0] - split[0],
-        tel.zmp_desired_m[1] - split[1],
-    ];
-    for (leg, n) in [(Leg::Left, t), (Leg::Right, 1.0 - t)] {
-        let n = n * g.mass_kg * g.gravity_m_s2;
+    let w = g.mass_kg * g.gravity_m_s2;
+    // The share puts the load-weighted ankle point at the desired ZMP's projection on the ankle
+    // segment, t = (p_y + 0.1)/0.2; the ankles add the rest, (p_x, 0), on both feet.
+    let p = tel.zmp_desired_m;
+    let t = (p[1] + 0.1) / 0.2;
+    assert!(
+        t > 0.0 && t < 1.0 && (tel.load_left - t).abs() < 1e-9,
+        "{tel:?}"
+    );
+    // CoM ahead and to the left of rest: the CoP goes further ahead and left to push it back.
+    assert!(p[0] > plant.c[0] && p[1] > plant.c[1], "{p:?}");
+    for (leg, share) in [(Leg::Left, t), (Leg::Right, 1.0 - t)] {
+        let n = share * w;
         let roll = q[robot.joint_index(leg, JointKind::AnkleRoll)];
         let tp = cmd[robot.joint_index(leg, JointKind::AnklePitch)].torque_ff_nm;
         let tr = cmd[robot.joint_index(leg, JointKind::AnkleRoll)].torque_ff_nm;
-        assert!((tp - n * delta[0] / roll.cos()).abs() < 1e-9, "{leg:?}");
-        assert!((tr + n * delta[1]).abs() < 1e-9, "{leg:?}");
+        assert!((tp - n * p[0] / roll.cos()).abs() < 1e-9, "{leg:?}");
+        assert!(tr.abs() < 1e-9, "{leg:?}");
+        // The knee's applied torque (feedforward plus its PD at this state) balances the load
+        // by virtual work, with the CoP where the ankles put it.
+        let applied = plant.knee_torque(&cmd, &q, &qd, leg);
+        let by_work = plant.knee_torque_by_virtual_work(&q, leg, n, [n * p[0], 0.0]);
+        assert!(
+            (applied - by_work).abs() < 1e-5 * by_work.abs(),
+            "{leg:?}: {applied} vs {by_work}"
+        );
     }
-    // CoM ahead and to the left of rest: the CoP goes further ahead and left to push it back.
-    assert!(delta[0] > 0.0 && delta[1] > 0.0, "{delta:?}");
+    // And the plant makes that CoP.
+    let cop = plant.step(&cmd, &q, [0.0; 2], DT);
+    assert!(
+        (cop[0] - p[0]).abs() < 1e-6 && (cop[1] - p[1]).abs() < 1e-6,
+        "{cop:?} vs {p:?}"
+    );
+}
+
+/// A desired CoP beyond the ankle line puts the whole weight on that foot, the rest of it on the
+/// ankle: the CoP reaches the polygon's outer edge less the margin, far beyond where the CoM's
+/// projection would share the load.
+#[test]
+fn a_cop_beyond_the_outer_ankle_loads_that_foot_alone() {
+    let params = BalanceParams {
+        stepping: SteppingParams {
+            enabled: false,
+            ..SteppingParams::default()
+        },
+        ..BalanceParams::default()
+    };
+    let (robot, mut ctl, mut plant) = reference_controller(&params);
+    plant.c = [0.0, 0.07];
+    let (q, qd) = plant.joint_state();
+    let mut cmd = vec![JointCommand::default(); 12];
+    let tel = ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
+    let g = &robot.geometry;
+    let outer = g.hip_width_m / 2.0 + g.sole.outer_m - params.cop_margin_m;
+    assert!(
+        tel.cop_saturated && (tel.load_left - 1.0).abs() < 1e-12,
+        "{tel:?}"
+    );
+    assert!((tel.zmp_desired_m[1] - outer).abs() < 1e-9, "{tel:?}");
+    let cop = plant.step(&cmd, &q, [0.0; 2], DT);
+    assert!((cop[1] - outer).abs() < 1e-6, "{cop:?}");
 }
 
 #[test]

@@ -203,7 +203,8 @@ pub struct BalanceParams {
     pub velocity_cutoff_hz: f64,
     /// CoM velocity source. Default `filter`.
     pub velocity_source: VelocitySource,
-    /// Distance the commanded per-foot CoP keeps from its sole's edges, m. Default 0.02.
+    /// Distance the commanded per-foot CoP keeps from its sole's edges, m. Default 0.01 (a
+    /// tenth of the reference sole's width; 2 cm cost the push sweep about 3 N·s sideways).
     pub cop_margin_m: f64,
     /// Rest point (CoM and ZMP at rest) relative to the midpoint of the ankles, support frame,
     /// m. Default `[0, 0]`.
@@ -239,7 +240,7 @@ impl Default for BalanceParams {
             stale_ticks: 3,
             velocity_cutoff_hz: 15.0,
             velocity_source: VelocitySource::Filter,
-            cop_margin_m: 0.02,
+            cop_margin_m: 0.01,
             rest_offset_m: [0.0, 0.0],
             stance_gains: StanceGains::default(),
             realtime: RealtimeConfig {
@@ -1118,14 +1119,16 @@ impl BalanceController {
                     .filter(|l| !self.lift_done && now >= l.at_s);
                 // A foot the plant (or the world) took off the ground, or a leg stretched past
                 // its reach, must step whatever the capture point says.
+                // (Not just after a touchdown: the landing foot may still be settling flat, and
+                // a foot that landed far out is stretched until the CoM comes over it.)
+                let settled = now - self.last_touchdown_s >= self.params.stepping.settle_s;
                 let forced = Leg::BOTH.into_iter().find(|&leg| {
                     let i = leg as usize;
-                    // (Not just after a touchdown: the landing foot may still be settling flat.)
-                    let lifted = kin.sole[i].z - kin.sole[1 - i].z > LOST_CONTACT_M
-                        && now - self.last_touchdown_s >= self.params.stepping.settle_s;
+                    let lifted = kin.sole[i].z - kin.sole[1 - i].z > LOST_CONTACT_M;
                     let hip = self.estimator.legs().hip(leg);
                     let stretch = (kin.ankle[i].x - hip.x).hypot(kin.ankle[i].y - hip.y);
-                    lifted || stretch > self.params.stepping.max_reach_m + STRETCH_MARGIN_M
+                    settled
+                        && (lifted || stretch > self.params.stepping.max_reach_m + STRETCH_MARGIN_M)
                 });
                 let start = |leg: Leg| Support::Swing(self.new_swing(leg, false, now, q));
                 if let Some(l) = lift_due {
@@ -1142,7 +1145,7 @@ impl BalanceController {
                 {
                     // Where the capture point goes under the estimated force.
                     let xi_f = [xi[0] + force_shift[0], xi[1] + force_shift[1]];
-                    support = start(self.swing_leg(xi_f, double_rest, loads_share));
+                    support = start(self.step_leg(c, v, xi, force, xi_f, double_rest, loads_share));
                 }
             }
             Support::Shift { stance, since_s } => {
@@ -1456,6 +1459,74 @@ impl BalanceController {
             [0.0; 2]
         };
         [0, 1].map(|i| p_ref[i] - kc * e[i] - kv * ed[i] + smc[i])
+    }
+
+    /// The leg whose capture step looks better one step ahead: for each leg, the LIPM predicts
+    /// the capture point at touchdown with the CoP held on the other sole (as near the capture
+    /// point as it allows), the foothold is planned as the swing will plan it, and the score is
+    /// how far inside the new double-support polygon (less the CoP margin) that capture point
+    /// lies; a stance leg that would run out of reach before touchdown disqualifies its
+    /// option. Ties go by [`Self::swing_leg`]. allocates: no.
+    #[allow(clippy::too_many_arguments)]
+    fn step_leg(
+        &self,
+        c: [f64; 2],
+        v: [f64; 2],
+        xi: [f64; 2],
+        force: [f64; 2],
+        xi_f: [f64; 2],
+        rest: [f64; 2],
+        left_share: f64,
+    ) -> Leg {
+        let score = |leg: Leg| -> f64 {
+            let st = other(leg) as usize;
+            let a = self.feet_w[st];
+            let m = self.params.cop_margin_m;
+            let b = self.sole_bounds[st];
+            let p = [
+                xi[0].clamp(a[0] + b[0] + m, a[0] + b[1] - m),
+                xi[1].clamp(a[1] + b[2] + m, a[1] + b[3] - m),
+            ];
+            let sp = &self.params.stepping;
+            let t = sp.swing_time_s + sp.landing_delay_s;
+            let w = self.omega_per_s;
+            let xi_td = stepping::predict_capture_point(xi, p, force, w, self.mass_kg, t);
+            let c_td = stepping::predict_com(c, v, p, force, w, self.mass_kg, t);
+            let legs = self.estimator.legs();
+            let stance_hip = legs.hip(other(leg));
+            let stretch = (c_td[0] + stance_hip.x - a[0]).hypot(c_td[1] + stance_hip.y - a[1]);
+            let drop = self.com_height_m - legs.com_above_hip_m - legs.ankle_height_m;
+            let length = legs.thigh_m + legs.shank_m;
+            let stance_reach = (length * length - drop * drop).max(0.0).sqrt();
+            if stretch > stance_reach {
+                return -1.0 - (stretch - stance_reach);
+            }
+            let hip = legs.hip(leg);
+            let to = stepping::foothold(
+                xi_td,
+                [c_td[0] + hip.x, c_td[1] + hip.y],
+                a,
+                leg.side(),
+                sp.max_reach_m,
+                sp.min_foot_separation_m,
+            );
+            let mut feet = self.feet_w;
+            feet[leg as usize] = to;
+            let poly = ConvexPolygon::from_feet(&Leg::BOTH.map(|l| FootPlacement {
+                ankle_xy_m: feet[l as usize],
+                yaw_rad: 0.0,
+                sole_bounds_m: self.sole_bounds[l as usize],
+            }));
+            poly.map_or(f64::NEG_INFINITY, |p| p.signed_distance(xi_td) - m)
+        };
+        let (l, r) = (score(Leg::Left), score(Leg::Right));
+        if (l - r).abs() < 1e-6 || !(l.is_finite() && r.is_finite()) {
+            self.swing_leg(xi_f, rest, left_share)
+        } else if l > r {
+            Leg::Left
+        } else {
+            Leg::Right
+        }
     }
 
     /// The leg that steps: the one on the side the capture point moves to, else the less

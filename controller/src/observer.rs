@@ -53,8 +53,11 @@ pub struct ObserverParams {
     /// filters `c` and `ċ` with the same gain but reports a zero force. Default true.
     pub enabled: bool,
     /// How fast the force estimate converges, Hz: the slowest observer pole is placed at
-    /// `exp(−2π·force_bandwidth_hz·T)`. Default 2 Hz (a 20 N step is estimated within 2 N in
-    /// about 0.2 s at 1 kHz).
+    /// `exp(−2π·force_bandwidth_hz·T)`. Default 4 Hz: a push is seen within tens of
+    /// milliseconds, so the CoP reaches the polygon's edge while the push still acts (at 2 Hz
+    /// the push sweep's sideways pushes escaped: 75 % of the one-step limit against 81 %). The
+    /// price is noise: the estimate's standard deviation is about 2.3 N for 0.1 mm of position
+    /// noise, against about 0.6 N at 2 Hz ([`DisturbanceObserver::force_noise_std_n`]).
     pub force_bandwidth_hz: f64,
     /// Standard deviation of the CoM position measurement, m. Default 1e-4 (0.1 mm).
     pub position_noise_m: f64,
@@ -66,7 +69,7 @@ impl Default for ObserverParams {
     fn default() -> Self {
         Self {
             enabled: true,
-            force_bandwidth_hz: 2.0,
+            force_bandwidth_hz: 4.0,
             position_noise_m: 1e-4,
             max_force_n: 200.0,
         }
@@ -518,8 +521,14 @@ pub(crate) mod tests {
         }
     }
 
+    /// The observer at 2 Hz, where these tests' settling and noise bands were set (the 4 Hz
+    /// default settles faster and is noisier: see the noise test).
     fn observer() -> DisturbanceObserver {
-        DisturbanceObserver::new(&ObserverParams::default(), w(), MASS, DT).unwrap()
+        let params = ObserverParams {
+            force_bandwidth_hz: 2.0,
+            ..ObserverParams::default()
+        };
+        DisturbanceObserver::new(&params, w(), MASS, DT).unwrap()
     }
 
     /// PD on the ZMP: `c̈ = −kp·c − kd·ċ` without force (kp = 20 s⁻², kd = 9 s⁻¹).
@@ -708,6 +717,20 @@ pub(crate) mod tests {
         assert!(mean.abs() < 0.3, "{mean}");
         assert!(peak < 3.0, "{peak}");
         assert!((std / predicted - 1.0).abs() < 0.3, "{std} vs {predicted}");
+        // The default bandwidth: noisier, still as predicted.
+        let mut obs = DisturbanceObserver::new(&ObserverParams::default(), w(), MASS, DT).unwrap();
+        let run = closed_loop(&mut obs, |_| 0.0, false, 5.0);
+        let f: Vec<f64> = run.est[1000..].iter().map(|e| e.force_n[0]).collect();
+        let std_default = (f.iter().map(|x| x * x).sum::<f64>() / f.len() as f64).sqrt();
+        let predicted_default = obs.force_noise_std_n();
+        eprintln!(
+            "no force, default bandwidth: f̂ rms {std_default:.3} N (predicted {predicted_default:.3})"
+        );
+        assert!(std_default > std, "{std_default} vs {std}");
+        assert!(
+            (std_default / predicted_default - 1.0).abs() < 0.3,
+            "{std_default} vs {predicted_default}"
+        );
     }
 
     #[test]
@@ -871,7 +894,7 @@ pub(crate) mod tests {
         assert!(p.enabled);
         assert_eq!(
             (p.force_bandwidth_hz, p.position_noise_m, p.max_force_n),
-            (2.0, 1e-4, 200.0)
+            (4.0, 1e-4, 200.0)
         );
         let p: ObserverParams = toml::from_str("force_bandwidth_hz = 5.0").unwrap();
         assert_eq!(p.force_bandwidth_hz, 5.0);

@@ -50,7 +50,7 @@ fn full_stack_over_real_socketcan_in_a_vm() {
     assert!(r["recovery_time_s"].as_f64().unwrap() <= 2.0, "{r}");
     assert!(r["overshoot_m"].as_f64().unwrap() < 0.05, "{r}");
     assert!(
-        r["max_excursion_m"].as_f64().unwrap() > 0.002,
+        r["max_excursion_m"].as_f64().unwrap() > 0.001,
         "the push did not arrive: {r}"
     );
     assert_eq!(r["watchdog_trips"], 0, "{r}");

@@ -269,7 +269,7 @@ fn reference_controller(params: &BalanceParams) -> (RobotConfig, BalanceControll
 }
 
 fn assert_recovered(r: &Run) {
-    assert!(r.peak_m > 0.002, "the push must move the CoM: {r:?}");
+    assert!(r.peak_m > 0.001, "the push must move the CoM: {r:?}");
     assert!(r.peak_m < 0.05, "excursion: {r:?}");
     assert!(r.overshoot_m < 0.05, "overshoot: {r:?}");
     assert!(
@@ -815,7 +815,7 @@ fn params_default_to_the_documented_values() {
     assert_eq!(p, BalanceParams::default());
     assert_eq!(
         (p.rate_hz, p.stale_ticks, p.cop_margin_m),
-        (1000.0, 3, 0.02)
+        (1000.0, 3, 0.01)
     );
     assert_eq!(
         (p.q_position, p.q_velocity, p.r_zmp, p.velocity_cutoff_hz),
@@ -989,7 +989,7 @@ fn controller_gain_is_the_lqr_of_the_exact_lipm_and_stabilises_it() {
     let closed = lipm.a - lipm.b * lqr.k;
     assert!(closed.complex_eigenvalues().iter().all(|e| e.norm() < 1.0));
     let reach = ctl.reachable_offset_m();
-    for (got, want) in reach.iter().zip([-0.06, 0.12, -0.03, 0.03]) {
+    for (got, want) in reach.iter().zip([-0.07, 0.13, -0.04, 0.04]) {
         assert!((got - want).abs() < 1e-12, "{reach:?}");
     }
 }

@@ -19,13 +19,14 @@ fn push_sweep_survives_80_percent_of_the_one_step_limit_in_every_direction() {
     assert_eq!(dirs.len(), 8, "{rep}");
     for d in dirs {
         eprintln!(
-            "{:6.1}°: survived {:6.2} N·s (fell at {:6.2}), ankle limit {:6.2}, one-step limit {:6.2}: {:4.0} %",
+            "{:6.1}°: survived {:6.2} N·s (fell at {:6.2}), ankle limit {:6.2}, one-step limit {:6.2}: {:4.0} % ({} runs failed)",
             d["direction_deg"].as_f64().unwrap(),
             d["survived_ns"].as_f64().unwrap(),
             d["fell_ns"].as_f64().unwrap(),
             d["ankle_limit_ns"].as_f64().unwrap(),
             d["one_step_limit_ns"].as_f64().unwrap(),
-            100.0 * d["ratio_to_one_step"].as_f64().unwrap()
+            100.0 * d["ratio_to_one_step"].as_f64().unwrap(),
+            d["failed_runs"]
         );
         // The bracket is real: something in it fell.
         assert!(d["fell_ns"].as_f64().unwrap() > d["survived_ns"].as_f64().unwrap());

@@ -71,6 +71,8 @@ pub struct DirectionResult {
     pub ratio_to_one_step: f64,
     /// Simulations run for this direction.
     pub runs: u32,
+    /// Of those, runs that ended in an error (counted as falls).
+    pub failed_runs: u32,
 }
 
 /// The sweep's report.
@@ -205,6 +207,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<SweepReport> {
         let u = [theta.cos(), theta.sin()];
         let (ankle, one_step) = analytic_limits(&robot, &params, u, args.push_duration);
         let mut runs = 0u32;
+        let mut failed_runs = 0u32;
         let mut survives = |j: f64| -> anyhow::Result<bool> {
             runs += 1;
             let f = j / args.push_duration;
@@ -226,7 +229,19 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<SweepReport> {
                 trace: None,
                 quiet: true,
             };
-            let r = sim::run(&sim_args)?;
+            // A run that errors (e.g. a lockstep stall hitting the timeout) did not show the
+            // robot standing: it counts as a fall, and is reported.
+            let r = match sim::run(&sim_args) {
+                Ok(r) => r,
+                Err(e) => {
+                    failed_runs += 1;
+                    eprintln!(
+                        "\n{:5.1}°: {j:.2} N·s run failed ({e:#}); counted as a fall",
+                        theta.to_degrees()
+                    );
+                    return Ok(false);
+                }
+            };
             if !args.json {
                 eprint!(
                     "\r{:5.1}°: {j:6.2} N·s {}   ",
@@ -272,6 +287,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<SweepReport> {
             one_step_limit_ns: one_step,
             ratio_to_one_step: lo / one_step,
             runs,
+            failed_runs,
         });
     }
     let _ = std::fs::remove_dir_all(&dir);

@@ -1218,9 +1218,7 @@ impl BalanceController {
             Support::Swing(s) => {
                 let st = other(s.leg) as usize;
                 let a = feet_w[st];
-                let m = self.params.cop_margin_m;
-                let b = self.sole_bounds[st];
-                let reach = [b[0] + m, b[1] - m, b[2] + m, b[3] - m];
+                let reach = self.sole_reach(st);
                 let p = if s.lift {
                     // Over the stance foot; in the lowering ramp, already towards the middle
                     // (the CoP at the stance sole's inner edge gives the return a head start).
@@ -1440,6 +1438,14 @@ impl BalanceController {
         [a[0] + dx / len * inset, a[1] + dy / len * inset]
     }
 
+    /// The CoP offsets from ankle `foot`'s projection its sole allows, less the CoP margin,
+    /// `[x_min, x_max, y_min, y_max]`, m. allocates: no.
+    fn sole_reach(&self, foot: usize) -> [f64; 4] {
+        let m = self.params.cop_margin_m;
+        let b = self.sole_bounds[foot];
+        [b[0] + m, b[1] - m, b[2] + m, b[3] - m]
+    }
+
     /// LQR (plus observer shift, already in `p_ref`, and the optional sliding-mode term) about a
     /// reference. allocates: no.
     fn balance_zmp(
@@ -1463,7 +1469,8 @@ impl BalanceController {
 
     /// The leg whose capture step looks better one step ahead: for each leg, the LIPM predicts
     /// the capture point at touchdown with the CoP held on the other sole (as near the capture
-    /// point as it allows), the foothold is planned as the swing will plan it, and the score is
+    /// point as it allows), the foothold is planned as the swing plans it (without its capture
+    /// offset), and the score is
     /// how far inside the new double-support polygon (less the CoP margin) that capture point
     /// lies; a stance leg that would run out of reach before touchdown disqualifies its
     /// option. Ties go by [`Self::swing_leg`]. allocates: no.
@@ -1481,11 +1488,10 @@ impl BalanceController {
         let score = |leg: Leg| -> f64 {
             let st = other(leg) as usize;
             let a = self.feet_w[st];
-            let m = self.params.cop_margin_m;
-            let b = self.sole_bounds[st];
+            let r = self.sole_reach(st);
             let p = [
-                xi[0].clamp(a[0] + b[0] + m, a[0] + b[1] - m),
-                xi[1].clamp(a[1] + b[2] + m, a[1] + b[3] - m),
+                xi[0].clamp(a[0] + r[0], a[0] + r[1]),
+                xi[1].clamp(a[1] + r[2], a[1] + r[3]),
             ];
             let sp = &self.params.stepping;
             let t = sp.swing_time_s + sp.landing_delay_s;
@@ -1495,9 +1501,7 @@ impl BalanceController {
             let legs = self.estimator.legs();
             let stance_hip = legs.hip(other(leg));
             let stretch = (c_td[0] + stance_hip.x - a[0]).hypot(c_td[1] + stance_hip.y - a[1]);
-            let drop = self.com_height_m - legs.com_above_hip_m - legs.ankle_height_m;
-            let length = legs.thigh_m + legs.shank_m;
-            let stance_reach = (length * length - drop * drop).max(0.0).sqrt();
+            let stance_reach = legs.stance_reach_m(self.com_height_m);
             if stretch > stance_reach {
                 return -1.0 - (stretch - stance_reach);
             }
@@ -1517,7 +1521,9 @@ impl BalanceController {
                 yaw_rad: 0.0,
                 sole_bounds_m: self.sole_bounds[l as usize],
             }));
-            poly.map_or(f64::NEG_INFINITY, |p| p.signed_distance(xi_td) - m)
+            poly.map_or(f64::NEG_INFINITY, |p| {
+                p.signed_distance(xi_td) - self.params.cop_margin_m
+            })
         };
         let (l, r) = (score(Leg::Left), score(Leg::Right));
         if (l - r).abs() < 1e-6 || !(l.is_finite() && r.is_finite()) {

@@ -135,6 +135,15 @@ impl LegGeometry {
         )
     }
 
+    /// How far (horizontally, m) a stance leg's hip can be from its ankle with the CoM at
+    /// `com_height_m` above the ground: `√(L² − Δz²)`, `L` thigh + shank, `Δz` the hip's height
+    /// above the ankle. allocates: no, blocks: no.
+    pub fn stance_reach_m(&self, com_height_m: f64) -> f64 {
+        let drop = com_height_m - self.com_above_hip_m - self.ankle_height_m;
+        let length = self.thigh_m + self.shank_m;
+        (length * length - drop * drop).max(0.0).sqrt()
+    }
+
     /// Forward kinematics of one leg. allocates: no, blocks: no.
     pub fn forward(&self, leg: Leg, q: &LegAngles) -> LegPose {
         let hip = self.hip(leg);

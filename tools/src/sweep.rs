@@ -137,9 +137,8 @@ fn analytic_limits(
     );
     let hip_along = half * u[1].abs();
     let swing_s = params.stepping.swing_time_s;
-    let drop = g.com_height_m - g.com_above_hip_m - g.ankle_height_m;
-    let leg = g.thigh_length_m + g.shank_length_m;
-    let stance_reach = (leg * leg - drop * drop).max(0.0).sqrt();
+    let stance_reach =
+        keel_controller::kinematics::LegGeometry::new(g).stance_reach_m(g.com_height_m);
     let captured = |j: f64| {
         let f = j / t_push;
         // 1-D LIPM along u (the stepping module's analytic predictions, on one axis).

@@ -56,8 +56,9 @@ pub struct ObserverParams {
     /// `exp(−2π·force_bandwidth_hz·T)`. Default 4 Hz: a push is seen within tens of
     /// milliseconds, so the CoP reaches the polygon's edge while the push still acts (at 2 Hz
     /// the push sweep's sideways pushes escaped: 75 % of the one-step limit against 81 %). The
-    /// price is noise: the estimate's standard deviation is about 2.3 N for 0.1 mm of position
-    /// noise, against about 0.6 N at 2 Hz ([`DisturbanceObserver::force_noise_std_n`]).
+    /// price is noise: for 0.1 mm of position noise the estimate's standard deviation is 2.4 N
+    /// (predicted 2.3 N), against 0.42 N at 2 Hz (predicted 0.40 N), in the noise test
+    /// ([`DisturbanceObserver::force_noise_std_n`]).
     pub force_bandwidth_hz: f64,
     /// Standard deviation of the CoM position measurement, m. Default 1e-4 (0.1 mm).
     pub position_noise_m: f64,

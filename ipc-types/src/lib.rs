@@ -408,6 +408,8 @@ pub struct VelocityCommand {
 pub struct FootTruth {
     /// Ankle position in the world, m.
     pub ankle_m: [f64; 3],
+    /// Heading of the foot (yaw of its x axis) in the world, rad.
+    pub yaw_rad: f64,
     /// Centre of pressure under this foot, m (ankle projection when unloaded).
     pub cop_m: [f64; 2],
     /// Normal force on this foot, N.
@@ -509,7 +511,13 @@ pub struct PlantTruth {
     /// CoM position in the world, m.
     pub com_m: [f64; 3],
     /// CoM velocity in the world, m/s.
-    pub com_vel_m_s: [f64; 2],
+    pub com_vel_m_s: [f64; 3],
+    /// Vertical CoM acceleration, m/s².
+    pub com_acc_z_m_s2: f64,
+    /// Pelvis heading (yaw) in the world, rad, not wrapped (it counts whole turns).
+    pub yaw_rad: f64,
+    /// Pelvis yaw rate, rad/s.
+    pub yaw_rate_rad_s: f64,
     /// Total centre of pressure, m.
     pub cop_m: [f64; 2],
     /// External force applied this period, N.
@@ -571,10 +579,10 @@ mod tests {
             16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8 + 8
         );
         assert_eq!(size_of::<VelocityCommand>(), 16 + 24);
-        assert_eq!(size_of::<FootTruth>(), 24 + 16 + 8 + 8);
+        assert_eq!(size_of::<FootTruth>(), 24 + 8 + 16 + 8 + 8);
         assert_eq!(
             size_of::<PlantTruth>(),
-            16 + 8 + 8 + 24 + 16 + 16 + 16 + 2 * 56 + 8 + 8 + 8 + 8 + 8 + 3 * 8
+            16 + 8 + 8 + 24 + 24 + 3 * 8 + 16 + 16 + 2 * 64 + 8 + 8 + 8 + 8 + 8 + 3 * 8
         );
         for a in [
             align_of::<ControllerTelemetry>(),

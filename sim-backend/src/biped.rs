@@ -1,22 +1,28 @@
-//! The whole plant for one robot: a LIPM body carried by two massless legs whose joints are driven
-//! by simulated MIT-mode drivers. [`BipedModel::step`] advances it in substeps of at most
-//! `max_substep_s`; each substep
+//! The whole plant for one robot: a point-mass body (the CoM, at the pelvis origin) with a yaw
+//! inertia, carried by two massless legs whose joints are driven by simulated MIT-mode drivers.
+//! [`BipedModel::step`] advances it in substeps of at most `max_substep_s`; each substep
 //!
 //! 1. applies the MIT law to every stance joint, whose angles come from flat-foot IK of the CoM
-//!    relative to its foot (so stance encoders show where the CoM is),
-//! 2. splits the weight between the feet in contact by what their knee torques carry (the rest
-//!    by the CoM's projection on the ankle line), turns their ankle torques into per-foot CoPs
-//!    and a total CoP ([`crate::contact`]),
-//! 3. integrates the body exactly with that CoP and the external force ([`crate::lipm`]),
-//! 4. integrates the swing-leg joints with the servo model ([`crate::servo`]),
-//! 5. checks for a fall, updates stance joint angles, and lets feet lift off or land.
+//!    relative to its foot in the pelvis frame (so stance encoders show where the CoM is and how
+//!    the pelvis is turned relative to each foot),
+//! 2. moves the CoM height towards what the stance legs' commanded joint positions hold it at
+//!    (the longest stance leg carries the body; a critically damped second-order response of
+//!    bandwidth `height_bandwidth_hz`), which sets the vertical acceleration `z̈`,
+//! 3. splits the normal load `m(g + z̈)` between the feet in contact by what their knee torques
+//!    carry (the rest by the CoM's projection on the ankle line), turns their ankle torques into
+//!    per-foot CoPs in each foot's frame and a total CoP ([`crate::contact`]),
+//! 4. integrates the horizontal motion exactly for that CoP and the external force with the
+//!    variable-height pendulum's `ω² = (g + z̈)/z` of the substep ([`crate::lipm`]), and the
+//!    pelvis yaw from the reaction of the stance hip-yaw torques, `I_z·ψ̈ = −Σ τ_hip_yaw`,
+//! 5. integrates the swing-leg joints with the servo model ([`crate::servo`]),
+//! 6. checks for a fall, updates stance joint angles, and lets feet lift off or land.
 //!
 //! A foot leaves contact when the FK of its commanded joint positions puts its sole more than
-//! `lift_off_height_m` above the ground while the other foot is in contact: a leg the controller
-//! retracts stops pushing on the ground and its share of the weight moves to the other leg (the
-//! LIPM keeps the CoM height, so the body does not sag). A foot also leaves contact when the CoM
-//! moved beyond its leg's reach. A swing foot lands, flat, where its sole comes back down
-//! to the ground after having risen above it. The robot has fallen when no foot is in contact, the
+//! `lift_off_height_m` above where the other stance leg holds the body: a leg the controller
+//! retracts stops pushing on the ground and its share of the load moves to the other leg. A foot
+//! also leaves contact when the CoM moved beyond its leg's reach. A swing foot lands, flat and
+//! turned as its hip-yaw joint turned it, where its sole comes back down to the ground after
+//! having risen above it; a foot in contact neither slides nor turns. The robot has fallen when no foot is in contact, the
 //! CoM is beyond the reach of every stance leg, or it leans more than `fall_lean_deg` from the
 //! centre of its stance ankles; from then on the body and joints freeze while the drivers keep
 //! answering.
@@ -89,6 +95,12 @@ pub struct PlantParams {
     pub joint_defaults: JointPhysics,
     /// Per joint (by name), departures from `joint_defaults`.
     pub joint: std::collections::BTreeMap<String, JointPhysicsOverride>,
+    /// The body's moment of inertia about the vertical axis through the CoM, kg·m² (default
+    /// 2.0, a 70 kg torso of about 0.35 × 0.25 m).
+    pub body_yaw_inertia_kg_m2: f64,
+    /// Bandwidth of the CoM height's response to the stance legs' commanded length, Hz
+    /// (default 8: stiff position-controlled legs).
+    pub height_bandwidth_hz: f64,
 }
 
 impl Default for PlantParams {
@@ -101,6 +113,8 @@ impl Default for PlantParams {
             lift_off_height_m: 0.01,
             joint_defaults: JointPhysics::default(),
             joint: std::collections::BTreeMap::new(),
+            body_yaw_inertia_kg_m2: 2.0,
+            height_bandwidth_hz: 8.0,
         }
     }
 }
@@ -129,6 +143,14 @@ impl PlantParams {
             f.finite("initial_com_offset_m", v)?;
         }
         f.non_negative("lift_off_height_m", self.lift_off_height_m)?;
+        f.positive("body_yaw_inertia_kg_m2", self.body_yaw_inertia_kg_m2)?;
+        f.within(
+            "height_bandwidth_hz",
+            self.height_bandwidth_hz,
+            0.1,
+            100.0,
+            "Hz",
+        )?;
         self.joint_defaults.validate(&f.sub("joint_defaults"))?;
         for name in self.joint.keys() {
             if !robot.joints.iter().any(|j| &j.name == name) {
@@ -168,6 +190,8 @@ impl JointPhysics {
 pub struct FootTruth {
     /// Ankle joint, world, m (z = ankle height while in contact).
     pub ankle_m: [f64; 3],
+    /// The foot's heading (yaw of its x axis), world, rad.
+    pub yaw_rad: f64,
     /// The foot's CoP, world x, y, m (the ankle projection when unloaded).
     pub cop_m: [f64; 2],
     /// True when the ankle torque asked for a CoP beyond the sole (the foot would tip).
@@ -183,10 +207,16 @@ pub struct FootTruth {
 pub struct Truth {
     /// Sim time, s.
     pub time_s: f64,
-    /// CoM position, world, m (z is the fixed LIPM height).
+    /// CoM position, world, m (z: height above the ground).
     pub com_m: [f64; 3],
-    /// Horizontal CoM velocity, world x, y, m/s (the height is fixed).
-    pub com_vel_m_s: [f64; 2],
+    /// CoM velocity, world, m/s.
+    pub com_vel_m_s: [f64; 3],
+    /// Vertical CoM acceleration, m/s².
+    pub com_acc_z_m_s2: f64,
+    /// Pelvis heading (yaw), world, rad (not wrapped: it counts whole turns).
+    pub yaw_rad: f64,
+    /// Pelvis yaw rate, rad/s.
+    pub yaw_rate_rad_s: f64,
     /// Total CoP (ZMP) of the last substep, world x, y, m.
     pub cop_m: [f64; 2],
     /// Feet, indexed by `Leg as usize`.
@@ -202,6 +232,8 @@ struct Foot {
     in_contact: bool,
     /// Ankle, world, m: fixed while in contact, from FK while swinging.
     ankle_m: Vector3<f64>,
+    /// Heading of the foot, world, rad: fixed while in contact, from FK while swinging.
+    yaw_rad: f64,
     cop: FootCop,
     normal_n: f64,
     /// The swing sole has been above the ground since lift-off (it may land again).
@@ -218,17 +250,34 @@ struct JointSim {
     command: JointCommandJs,
 }
 
+/// The CoM height and its rates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Height {
+    z_m: f64,
+    zd_m_s: f64,
+    zdd_m_s2: f64,
+}
+
+/// The pelvis heading and its rate.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Yaw {
+    rad: f64,
+    rate_rad_s: f64,
+}
+
 /// The plant state of one robot. See the module documentation for what a step does.
 #[derive(Debug, Clone)]
 pub struct BipedModel {
     geometry: Geometry,
     params: PlantParams,
     lipm: Lipm,
-    weight_n: f64,
     /// `|c − stance centre|` beyond which the robot has fallen, m.
     fall_offset_m: f64,
     time_s: f64,
+    /// Horizontal CoM state, world.
     com: LipmState,
+    height: Height,
+    yaw: Yaw,
     cop_m: [f64; 2],
     feet: [Foot; 2],
     joints: Vec<JointSim>,
@@ -243,9 +292,9 @@ const GROUND_EPS_M: f64 = 1e-9;
 const VELOCITY_PROBE_S: f64 = 1e-5;
 
 impl BipedModel {
-    /// Builds the plant standing on both feet: ankles at `(0, ±hip_width/2)`, the CoM at
-    /// `initial_com_offset_m` from their midpoint at the LIPM height, at rest; every joint limp
-    /// until its first command.
+    /// Builds the plant standing on both feet: ankles at `(0, ±hip_width/2)` pointing along x,
+    /// the CoM at `initial_com_offset_m` from their midpoint at the nominal height, at rest and
+    /// facing x; every joint limp until its first command.
     pub fn new(robot: &RobotConfig, params: &PlantParams) -> Result<Self, ConfigError> {
         params.validate(robot)?;
         let g = robot.geometry.clone();
@@ -257,6 +306,7 @@ impl BipedModel {
         let foot = |leg: Leg| Foot {
             in_contact: true,
             ankle_m: Vector3::new(0.0, leg.side() * g.hip_width_m / 2.0, g.ankle_height_m),
+            yaw_rad: 0.0,
             cop: FootCop::default(),
             normal_n: 0.0,
             airborne: false,
@@ -274,8 +324,12 @@ impl BipedModel {
             })
             .collect();
         let mut m = Self {
-            weight_n: g.mass_kg * g.gravity_m_s2,
             fall_offset_m: g.com_height_m * params.fall_lean_deg.to_radians().tan(),
+            height: Height {
+                z_m: g.com_height_m,
+                zd_m_s: 0.0,
+                zdd_m_s2: 0.0,
+            },
             geometry: g,
             params: params.clone(),
             lipm,
@@ -284,6 +338,7 @@ impl BipedModel {
                 pos_m: params.initial_com_offset_m,
                 vel_m_s: [0.0; 2],
             },
+            yaw: Yaw::default(),
             cop_m: [0.0; 2],
             feet,
             joints,
@@ -337,18 +392,22 @@ impl BipedModel {
 
     /// Ground truth now. allocates: no, blocks: no.
     pub fn truth(&self) -> Truth {
-        let h = self.geometry.com_height_m;
         let foot = |f: &Foot| FootTruth {
             ankle_m: [f.ankle_m.x, f.ankle_m.y, f.ankle_m.z],
+            yaw_rad: f.yaw_rad,
             cop_m: f.cop.cop_m,
             cop_clamped: f.cop.clamped,
             normal_force_n: f.normal_n,
             in_contact: f.in_contact,
         };
+        let [vx, vy] = self.com.vel_m_s;
         Truth {
             time_s: self.time_s,
-            com_m: [self.com.pos_m[0], self.com.pos_m[1], h],
-            com_vel_m_s: self.com.vel_m_s,
+            com_m: [self.com.pos_m[0], self.com.pos_m[1], self.height.z_m],
+            com_vel_m_s: [vx, vy, self.height.zd_m_s],
+            com_acc_z_m_s2: self.height.zdd_m_s2,
+            yaw_rad: self.yaw.rad,
+            yaw_rate_rad_s: self.yaw.rate_rad_s,
             cop_m: self.cop_m,
             feet: [foot(&self.feet[0]), foot(&self.feet[1])],
             fell: self.fell_at_s.is_some(),
@@ -390,9 +449,41 @@ impl BipedModel {
                 j.servo.torque_max_nm,
             );
         }
+        // The longest stance leg carries the body; a stance leg that holds no position is a
+        // strut at its present length (the plant does not model a collapsing leg).
+        let held = Leg::BOTH.map(|leg| self.held_height_m(leg));
+        let target = Leg::BOTH
+            .iter()
+            .filter(|&&leg| in_contact[leg as usize])
+            .map(|&leg| held[leg as usize].unwrap_or(self.height.z_m))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let target = if target.is_finite() {
+            target
+        } else {
+            self.height.z_m
+        };
+        let wn = 2.0 * std::f64::consts::PI * self.params.height_bandwidth_hz;
+        // Feet cannot pull on the ground (z̈ ≥ −g), and legs push with at most twice the weight.
+        let g = self.geometry.gravity_m_s2;
+        self.height.zdd_m_s2 =
+            (wn * wn * (target - self.height.z_m) - 2.0 * wn * self.height.zd_m_s).clamp(-g, g);
         self.update_contact_forces();
 
-        self.com = self.lipm.advance_exact(&self.com, self.cop_m, f_ext_n, h);
+        // The variable-height pendulum over this substep: ω² = (g + z̈)/z (a body in free fall
+        // has no pendulum term left; the floor keeps ω positive).
+        let w2 = ((g + self.height.zdd_m_s2) / self.height.z_m).max(1e-6 * g / self.height.z_m);
+        if let Ok(pendulum) = Lipm::new(w2.sqrt(), self.lipm.mass_kg()) {
+            self.com = pendulum.advance_exact(&self.com, self.cop_m, f_ext_n, h);
+        }
+        let yaw_torque: f64 = Leg::BOTH
+            .iter()
+            .filter(|&&leg| in_contact[leg as usize])
+            .map(|&leg| self.joints[self.joint(leg, JointKind::HipYaw)].tau_nm)
+            .sum();
+        self.yaw.rate_rad_s -= yaw_torque / self.params.body_yaw_inertia_kg_m2 * h;
+        self.yaw.rad += self.yaw.rate_rad_s * h;
+        self.height.zd_m_s += self.height.zdd_m_s2 * h;
+        self.height.z_m += self.height.zd_m_s * h;
         for j in self
             .joints
             .iter_mut()
@@ -405,6 +496,9 @@ impl BipedModel {
         if self.has_fallen() {
             self.fell_at_s = Some(self.time_s);
             self.com.vel_m_s = [0.0; 2];
+            self.height.zd_m_s = 0.0;
+            self.height.zdd_m_s2 = 0.0;
+            self.yaw.rate_rad_s = 0.0;
             for j in &mut self.joints {
                 j.state.qd_rad_s = 0.0;
             }
@@ -417,18 +511,30 @@ impl BipedModel {
                 if self.update_stance_leg(leg).is_err() {
                     // Beyond this leg's reach (but not every leg's): the leg drags its foot up.
                     self.lift_off(leg);
-                } else if in_contact[1 - i]
-                    && self.feet[1 - i].in_contact
-                    && self.position_controlled(leg)
-                    && self.sole_height_m(&self.commanded_angles(leg), leg)
-                        > self.params.lift_off_height_m
+                } else if let (true, true, Some(z)) =
+                    (in_contact[1 - i], self.feet[1 - i].in_contact, held[i])
                 {
-                    self.lift_off(leg);
+                    // A leg held shorter than the other by more than the threshold leaves the
+                    // ground: the other leg carries the body.
+                    let body = held[1 - i].unwrap_or(self.height.z_m);
+                    if body - z > self.params.lift_off_height_m {
+                        self.lift_off(leg);
+                    }
                 }
             } else {
                 self.update_swing_foot(leg);
             }
         }
+    }
+
+    /// The CoM height a stance leg's commanded joint positions hold the body at (its commanded
+    /// sole on the ground), m; `None` for a leg in the air or one that holds no position.
+    fn held_height_m(&self, leg: Leg) -> Option<f64> {
+        (self.feet[leg as usize].in_contact && self.position_controlled(leg)).then(|| {
+            -kinematics::forward(&self.geometry, leg, &self.commanded_angles(leg))
+                .sole_m
+                .z
+        })
     }
 
     /// Loads, per-foot CoPs and the total CoP from the stance joints' torques.
@@ -445,7 +551,8 @@ impl BipedModel {
                 .state
                 .q_rad
         });
-        // What each stance knee carries (only double support needs it).
+        let to_pelvis = kinematics::rot_z(-self.yaw.rad);
+        // What each stance knee carries (only double support needs it), in the pelvis frame.
         let knee_loads = Leg::BOTH.map(|leg| {
             let i = leg as usize;
             if in_contact != [true, true] {
@@ -456,31 +563,35 @@ impl BipedModel {
             let axis = kinematics::rot_z(q.get(JointKind::HipYaw))
                 * kinematics::rot_x(q.get(JointKind::HipRoll))
                 * Vector3::y();
-            let a = self.feet[i].ankle_m - c;
-            let ground = Vector3::new(a.x, a.y, -self.geometry.com_height_m);
+            let a = to_pelvis * (self.feet[i].ankle_m - c);
+            let ground = Vector3::new(a.x, a.y, -self.height.z_m);
             let t = torques[i];
+            // The ankle torques' load-weighted CoP offset, foot frame → pelvis frame.
+            let (s, co) = (self.feet[i].yaw_rad - self.yaw.rad).sin_cos();
+            let (dx, dy) = (t.pitch_nm * rolls[i].cos(), -t.roll_nm);
             contact::knee_supported_load(
                 self.joints[self.joint(leg, JointKind::Knee)].tau_nm,
                 &pose.knee_m,
                 &axis,
                 &ground,
-                [t.pitch_nm * rolls[i].cos(), -t.roll_nm],
+                [co * dx - s * dy, s * dx + co * dy],
             )
         });
-        let loads = contact::normal_loads(
-            self.weight_n,
-            self.com.pos_m,
-            ankles,
-            in_contact,
-            knee_loads,
-        );
+        let normal_n =
+            (self.lipm.mass_kg() * (self.geometry.gravity_m_s2 + self.height.zdd_m_s2)).max(0.0);
+        let loads = contact::normal_loads(normal_n, self.com.pos_m, ankles, in_contact, knee_loads);
         for leg in Leg::BOTH {
             let i = leg as usize;
-            let torque = torques[i];
-            let roll = rolls[i];
             self.feet[i].normal_n = loads[i];
-            self.feet[i].cop =
-                contact::foot_cop(&self.geometry.sole, leg, ankles[i], torque, roll, loads[i]);
+            self.feet[i].cop = contact::foot_cop(
+                &self.geometry.sole,
+                leg,
+                ankles[i],
+                self.feet[i].yaw_rad,
+                torques[i],
+                rolls[i],
+                loads[i],
+            );
         }
         if let Some(p) = contact::total_cop(self.feet.map(|f| f.cop.cop_m), loads) {
             self.cop_m = p;
@@ -492,11 +603,7 @@ impl BipedModel {
     }
 
     fn com_world(&self) -> Vector3<f64> {
-        Vector3::new(
-            self.com.pos_m[0],
-            self.com.pos_m[1],
-            self.geometry.com_height_m,
-        )
+        Vector3::new(self.com.pos_m[0], self.com.pos_m[1], self.height.z_m)
     }
 
     fn leg_angles(&self, leg: Leg) -> LegAngles {
@@ -515,21 +622,30 @@ impl BipedModel {
         LegAngles(self.leg_joints[leg as usize].map(|j| self.joints[j].command.position_rad))
     }
 
-    /// Height of a leg's sole above the ground for joint angles `q`, m.
-    fn sole_height_m(&self, q: &LegAngles, leg: Leg) -> f64 {
-        self.geometry.com_height_m + kinematics::forward(&self.geometry, leg, q).sole_m.z
+    /// Flat-foot IK of a stance leg for the CoM at `com` (world, m) and the pelvis at heading
+    /// `yaw_rad`: the ankle relative to the CoM in the pelvis frame, the foot turned by its
+    /// heading less the pelvis's.
+    fn stance_ik(
+        &self,
+        leg: Leg,
+        com: &Vector3<f64>,
+        yaw_rad: f64,
+    ) -> Result<LegAngles, kinematics::IkError> {
+        let f = &self.feet[leg as usize];
+        let rel = kinematics::rot_z(-yaw_rad) * (f.ankle_m - com);
+        kinematics::flat_foot_ik_yawed(&self.geometry, leg, &rel, f.yaw_rad - yaw_rad)
     }
 
     /// Sets a stance leg's joint angles and velocities from flat-foot IK of the CoM.
     fn update_stance_leg(&mut self, leg: Leg) -> Result<(), kinematics::IkError> {
-        let g = &self.geometry;
-        let ankle = self.feet[leg as usize].ankle_m;
         let c = self.com_world();
-        let q = kinematics::flat_foot_ik(g, leg, &(ankle - c))?;
-        // The foot stays put, so the ankle moves by −ċ relative to the pelvis.
-        let dv = Vector3::new(self.com.vel_m_s[0], self.com.vel_m_s[1], 0.0) * VELOCITY_PROBE_S;
-        let ahead = kinematics::flat_foot_ik(g, leg, &(ankle - c - dv));
-        let behind = kinematics::flat_foot_ik(g, leg, &(ankle - c + dv));
+        let q = self.stance_ik(leg, &c, self.yaw.rad)?;
+        // The foot stays put; the body moves by its velocity and turns at its yaw rate.
+        let dc = Vector3::new(self.com.vel_m_s[0], self.com.vel_m_s[1], self.height.zd_m_s)
+            * VELOCITY_PROBE_S;
+        let dyaw = self.yaw.rate_rad_s * VELOCITY_PROBE_S;
+        let ahead = self.stance_ik(leg, &(c + dc), self.yaw.rad + dyaw);
+        let behind = self.stance_ik(leg, &(c - dc), self.yaw.rad - dyaw);
         let qd = match (ahead, behind) {
             (Ok(a), Ok(b)) => {
                 [0, 1, 2, 3, 4, 5].map(|k| (a.0[k] - b.0[k]) / (2.0 * VELOCITY_PROBE_S))
@@ -558,13 +674,14 @@ impl BipedModel {
     fn update_swing_foot(&mut self, leg: Leg) {
         let pose = kinematics::forward(&self.geometry, leg, &self.leg_angles(leg));
         let c = self.com_world();
+        let to_world = kinematics::rot_z(self.yaw.rad);
         let i = leg as usize;
-        self.feet[i].ankle_m = c + pose.ankle_m;
-        let sole_z = self.geometry.com_height_m + pose.sole_m.z;
-        if sole_z > GROUND_EPS_M {
+        self.feet[i].ankle_m = c + to_world * pose.ankle_m;
+        self.feet[i].yaw_rad = self.yaw.rad + kinematics::yaw_of(&pose.foot_rotation);
+        let sole = c + to_world * pose.sole_m;
+        if sole.z > GROUND_EPS_M {
             self.feet[i].airborne = true;
         } else if self.feet[i].airborne {
-            let sole = c + pose.sole_m;
             let swing_ankle = self.feet[i].ankle_m;
             self.feet[i].ankle_m = Vector3::new(sole.x, sole.y, self.geometry.ankle_height_m);
             self.feet[i].in_contact = true;
@@ -578,6 +695,7 @@ impl BipedModel {
     fn has_fallen(&self) -> bool {
         let c = self.com_world();
         let reach = self.geometry.thigh_length_m + self.geometry.shank_length_m;
+        let to_world = kinematics::rot_z(self.yaw.rad);
         let (mut stance, mut in_reach) = (0usize, false);
         let mut centre = [0.0; 2];
         for leg in Leg::BOTH {
@@ -586,7 +704,7 @@ impl BipedModel {
                 stance += 1;
                 centre[0] += f.ankle_m.x;
                 centre[1] += f.ankle_m.y;
-                let hip = c + kinematics::hip_position(&self.geometry, leg);
+                let hip = c + to_world * kinematics::hip_position(&self.geometry, leg);
                 in_reach |= (f.ankle_m - hip).norm() <= reach;
             }
         }
@@ -754,7 +872,7 @@ mod tests {
         let t = m.truth();
         assert_eq!(t.fell_at_s, at.fell_at_s);
         assert_eq!(t.com_m, at.com_m);
-        assert_eq!(t.com_vel_m_s, [0.0; 2]);
+        assert_eq!(t.com_vel_m_s, [0.0; 3]);
         assert!((t.time_s - at.time_s - 0.1).abs() < 1e-9);
         m.set_command(knee, torque(7.0));
         m.step(DT, [0.0; 2]).unwrap();
@@ -1020,7 +1138,10 @@ mod tests {
         // The landed leg's encoders show the CoM again.
         let rel = Vector3::from(t.feet[1].ankle_m) - Vector3::from(t.com_m);
         let q = LegAngles(r.leg_joints[Leg::Right as usize].map(|j| m.joint_reading(j).0));
-        assert!((forward(g, Leg::Right, &q).ankle_m - rel).norm() < 1e-12);
+        // Not to machine precision: the landing leg reaches its held height within the substep
+        // in which the body height integrates, so they agree to well under a micron.
+        let e = (forward(g, Leg::Right, &q).ankle_m - rel).norm();
+        assert!(e < 1e-6, "encoders and truth differ by {e} m");
         for _ in 0..100 {
             command(&mut m, &down);
             m.step(DT, [0.0; 2]).unwrap();
@@ -1054,22 +1175,109 @@ mod tests {
         // With the CoM between the feet and the CoP at the left ankle, the body now falls
         // towards the lifted side, as the LIPM says: c̈_y = ω²(c_y − p_y) < 0.
         assert!(t.com_vel_m_s[1] < 0.0, "{t:?}");
-        // The last foot on the ground never lifts, whatever it is told.
+        // Both legs told to shorten by the same 5 cm: neither leaves the ground, the body comes
+        // down 5 cm instead (never faster than free fall), and the feet carry its weight again.
         let mut m = model([0.0, 0.0]);
-        command_leg(&mut m, &r, Leg::Right, &up);
-        command_leg(
-            &mut m,
-            &r,
-            Leg::Left,
-            &leg_target(&r.geometry, Leg::Left, [0.0, 0.0], 0.0, 0.05),
-        );
-        m.step(DT, [0.0; 2]).unwrap();
+        let h0 = m.truth().com_m[2];
+        let both_up = Leg::BOTH.map(|leg| leg_target(&r.geometry, leg, [0.0, 0.0], 0.0, 0.05));
+        for _ in 0..1000 {
+            for leg in Leg::BOTH {
+                command_leg(&mut m, &r, leg, &both_up[leg as usize]);
+            }
+            m.step(DT, [0.0; 2]).unwrap();
+            let t = m.truth();
+            assert!(t.feet[0].in_contact && t.feet[1].in_contact, "{t:?}");
+            assert!(t.com_acc_z_m_s2 >= -9.81, "{t:?}");
+        }
         let t = m.truth();
-        assert_eq!(
-            u32::from(t.feet[0].in_contact) + u32::from(t.feet[1].in_contact),
-            1,
+        assert!((t.com_m[2] - (h0 - 0.05)).abs() < 1e-4, "{t:?}");
+        let load = t.feet[0].normal_force_n + t.feet[1].normal_force_n;
+        assert!((load - 70.0 * 9.81).abs() < 1.0, "{t:?}");
+    }
+
+    #[test]
+    fn a_stance_hip_yaw_servo_turns_the_pelvis_as_a_damped_oscillator_and_the_foot_stays() {
+        // Single support on the left with the CoM straight above the ankle and the ankle joints
+        // limp (zero torque: the CoP stays under the CoM, which therefore stays put however the
+        // offset hip swings round the turning pelvis), so yaw is the only motion. Hip yaw q = φ_foot − ψ; its servo's τ turns the pelvis by −τ/I_z, so ψ
+        // obeys I_z·ψ̈ = −kp·(q_ref + ψ) − kd·ψ̇ (φ = 0): the 2nd-order response, solved here.
+        let r = robot();
+        let g = &r.geometry;
+        let c0 = [0.0, g.hip_width_m / 2.0];
+        let mut m = model(c0);
+        let (kp, kd, q_ref) = (30.0, 8.0, 0.2);
+        let i_z = PlantParams::default().body_yaw_inertia_kg_m2;
+        let stance = leg_target(g, Leg::Left, c0, 0.0, 0.0);
+        let up = leg_target(g, Leg::Right, c0, 0.0, 0.05);
+        let hip_yaw = ankle_joint(&r, Leg::Left, JointKind::HipYaw);
+        let (wn, zeta) = ((kp / i_z).sqrt(), kd / (2.0 * (kp * i_z).sqrt()));
+        let wd = wn * (1.0 - zeta * zeta).sqrt();
+        let analytic = |t: f64| {
+            // ψ(0) = 0, ψ̇(0) = 0, settling at −q_ref.
+            -q_ref
+                * (1.0
+                    - (-zeta * wn * t).exp() * ((wd * t).cos() + zeta * wn / wd * (wd * t).sin()))
+        };
+        let mut worst = 0.0_f64;
+        for k in 1..=4000 {
+            command_leg(&mut m, &r, Leg::Left, &stance);
+            m.set_command(hip_yaw, hold(q_ref, kp, kd));
+            for (k, kind) in [(4, JointKind::AnklePitch), (5, JointKind::AnkleRoll)] {
+                m.set_command(
+                    ankle_joint(&r, Leg::Left, kind),
+                    hold(stance.0[k], 0.0, 0.0),
+                );
+            }
+            command_leg(&mut m, &r, Leg::Right, &up);
+            m.step(DT, [0.0; 2]).unwrap();
+            let t = m.truth();
+            worst = worst.max((t.yaw_rad - analytic(k as f64 * DT)).abs());
+            assert!(t.feet[0].in_contact && !t.fell, "{t:?}");
+        }
+        let t = m.truth();
+        // Semi-implicit Euler at 0.25 ms against the closed form: a few tenths of a milliradian.
+        assert!(worst < 1e-3, "yaw off the analytic response by {worst} rad");
+        assert!((t.yaw_rad + q_ref).abs() < 1e-3, "{t:?}");
+        assert!(t.yaw_rate_rad_s.abs() < 1e-3, "{t:?}");
+        assert_eq!(t.feet[0].yaw_rad, 0.0, "the stance foot does not turn");
+        assert!((m.joint_reading(hip_yaw).0 - q_ref).abs() < 1e-3);
+        // The swing foot, its hip yaw held at zero, turned with the pelvis.
+        assert!((t.feet[1].yaw_rad - t.yaw_rad).abs() < 1e-2, "{t:?}");
+        let c = t.com_m;
+        assert!(
+            (c[0] - c0[0]).abs() < 1e-9 && (c[1] - c0[1]).abs() < 1e-9,
             "{t:?}"
         );
+    }
+
+    #[test]
+    fn the_body_height_follows_a_small_leg_shortening_as_a_critically_damped_system() {
+        // 2 mm: small enough that z̈ stays inside its ±g clamp, so the closed form
+        // z(t) = z₁ + (z₀ − z₁)(1 + ω t)e^(−ω t) holds throughout; and the feet carry m(g + z̈).
+        let r = robot();
+        let mut m = model([0.0, 0.0]);
+        let z0 = m.truth().com_m[2];
+        let dz = 0.002;
+        let legs = Leg::BOTH.map(|leg| leg_target(&r.geometry, leg, [0.0, 0.0], 0.0, dz));
+        let w = 2.0 * std::f64::consts::PI * PlantParams::default().height_bandwidth_hz;
+        let mut worst = 0.0_f64;
+        let mut worst_load = 0.0_f64;
+        for k in 1..=500 {
+            for leg in Leg::BOTH {
+                command_leg(&mut m, &r, leg, &legs[leg as usize]);
+            }
+            m.step(DT, [0.0; 2]).unwrap();
+            let t = m.truth();
+            let s = k as f64 * DT;
+            let z = (z0 - dz) + dz * (1.0 + w * s) * (-w * s).exp();
+            worst = worst.max((t.com_m[2] - z).abs());
+            let load = t.feet[0].normal_force_n + t.feet[1].normal_force_n;
+            worst_load = worst_load.max((load - 70.0 * (9.81 + t.com_acc_z_m_s2)).abs());
+            assert!(t.com_acc_z_m_s2.abs() < 9.81, "{t:?}");
+        }
+        assert!(worst < 2e-5, "height off the closed form by {worst} m");
+        assert!(worst_load < 1e-6, "loads off m(g + z̈) by {worst_load} N");
+        assert!((m.truth().com_m[2] - (z0 - dz)).abs() < 1e-6);
     }
 
     #[test]

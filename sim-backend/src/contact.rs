@@ -39,13 +39,15 @@ pub struct FootCop {
     pub clamped: bool,
 }
 
-/// The CoP of one foot whose ankle projects to `ankle_xy_m` (m), carrying `normal_n` (N), with
-/// the ankle roll joint at `ankle_roll_rad`. With no load the CoP is the ankle projection.
-/// allocates: no, blocks: no.
+/// The CoP of one foot whose ankle projects to `ankle_xy_m` (m) and which points along world
+/// yaw `foot_yaw_rad`, carrying `normal_n` (N), with the ankle roll joint at `ankle_roll_rad`.
+/// The ankle torques act in the foot's frame, where the sole clamps the CoP; with no load the
+/// CoP is the ankle projection. allocates: no, blocks: no.
 pub fn foot_cop(
     sole: &Sole,
     leg: Leg,
     ankle_xy_m: [f64; 2],
+    foot_yaw_rad: f64,
     torque: AnkleTorque,
     ankle_roll_rad: f64,
     normal_n: f64,
@@ -60,8 +62,12 @@ pub fn foot_cop(
     let dx = torque.pitch_nm * ankle_roll_rad.cos() / normal_n;
     let dy = -torque.roll_nm / normal_n;
     let (cx, cy) = (dx.clamp(x_min, x_max), dy.clamp(y_min, y_max));
+    let (s, c) = foot_yaw_rad.sin_cos();
     FootCop {
-        cop_m: [ankle_xy_m[0] + cx, ankle_xy_m[1] + cy],
+        cop_m: [
+            ankle_xy_m[0] + c * cx - s * cy,
+            ankle_xy_m[1] + s * cx + c * cy,
+        ],
         clamped: cx != dx || cy != dy,
     }
 }
@@ -134,6 +140,7 @@ pub fn normal_loads(
     knee_loads_n: [Option<f64>; 2],
 ) -> [f64; 2] {
     match in_contact {
+        _ if weight_n <= 0.0 => [0.0, 0.0],
         [true, true] => {
             let k = knee_loads_n.map(|n| n.unwrap_or(0.0).max(0.0));
             let carried = k[0] + k[1];
@@ -191,11 +198,33 @@ mod tests {
     const NO_KNEES: [Option<f64>; 2] = [None, None];
 
     #[test]
+    fn a_yawed_foot_turns_its_cop_offset_with_it() {
+        // 100 N·m of pitch under 1000 N: 10 cm ahead of the ankle in the foot's frame; the foot
+        // turned by 90°: 10 cm along world y.
+        let t = AnkleTorque {
+            pitch_nm: 10.0,
+            roll_nm: 0.0,
+        };
+        let c = foot_cop(
+            &sole(),
+            Leg::Left,
+            ANKLE,
+            std::f64::consts::FRAC_PI_2,
+            t,
+            0.0,
+            100.0,
+        );
+        assert!((c.cop_m[0] - ANKLE[0]).abs() < 1e-12, "{c:?}");
+        assert!((c.cop_m[1] - ANKLE[1] - 0.1).abs() < 1e-12, "{c:?}");
+    }
+
+    #[test]
     fn zero_ankle_torque_puts_the_cop_at_the_ankle_projection() {
         let c = foot_cop(
             &sole(),
             Leg::Right,
             ANKLE,
+            0.0,
             AnkleTorque::default(),
             0.1,
             300.0,
@@ -216,7 +245,7 @@ mod tests {
             roll_nm: -10.0,
         };
         assert_eq!(
-            foot_cop(&sole(), Leg::Left, ANKLE, t, 0.0, 0.0).cop_m,
+            foot_cop(&sole(), Leg::Left, ANKLE, 0.0, t, 0.0, 0.0).cop_m,
             ANKLE
         );
     }
@@ -228,6 +257,7 @@ mod tests {
             &sole(),
             Leg::Left,
             ANKLE,
+            0.0,
             AnkleTorque {
                 pitch_nm: 10.0,
                 roll_nm: 0.0,
@@ -241,6 +271,7 @@ mod tests {
             &sole(),
             Leg::Left,
             ANKLE,
+            0.0,
             AnkleTorque {
                 pitch_nm: 0.0,
                 roll_nm: 5.0,
@@ -264,6 +295,7 @@ mod tests {
                 &s,
                 Leg::Right,
                 ANKLE,
+                0.0,
                 AnkleTorque {
                     pitch_nm: pitch,
                     roll_nm: roll,
@@ -290,7 +322,7 @@ mod tests {
             pitch_nm: 100.0,
             roll_nm: 100.0,
         };
-        let c = foot_cop(&s, Leg::Left, ANKLE, big, 0.0, n);
+        let c = foot_cop(&s, Leg::Left, ANKLE, 0.0, big, 0.0, n);
         assert!(c.clamped);
         assert!((c.cop_m[0] - (ANKLE[0] + s.front_m)).abs() < 1e-15);
         // Positive roll torque pushes to −y: for the left foot that is the inner edge.
@@ -299,6 +331,7 @@ mod tests {
             &s,
             Leg::Right,
             ANKLE,
+            0.0,
             AnkleTorque {
                 pitch_nm: -100.0,
                 roll_nm: 100.0,

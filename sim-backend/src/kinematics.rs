@@ -153,6 +153,30 @@ pub fn flat_foot_ik(
     Ok(LegAngles([0.0, roll, pitch, knee, -(pitch + knee), -roll]))
 }
 
+/// Flat-foot inverse kinematics for a foot turned by `foot_yaw_rad` about z relative to the
+/// pelvis: the hip yaw joint takes the turn, the rest of the chain is [`flat_foot_ik`] in the
+/// turned frame. allocates: no, blocks: no.
+pub fn flat_foot_ik_yawed(
+    geometry: &Geometry,
+    leg: Leg,
+    ankle_m: &Vector3<f64>,
+    foot_yaw_rad: f64,
+) -> Result<LegAngles, IkError> {
+    if !foot_yaw_rad.is_finite() {
+        return Err(IkError::NonFinite);
+    }
+    let hip = hip_position(geometry, leg);
+    let turned = hip + rot_z(-foot_yaw_rad) * (ankle_m - hip);
+    let mut q = flat_foot_ik(geometry, leg, &turned)?;
+    q.set(JointKind::HipYaw, foot_yaw_rad);
+    Ok(q)
+}
+
+/// Yaw of a rotation about the world z axis (the heading of its x axis), rad.
+pub fn yaw_of(r: &Matrix3<f64>) -> f64 {
+    r[(1, 0)].atan2(r[(0, 0)])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -170,6 +194,24 @@ mod tests {
             leg.side() * g.hip_width_m / 2.0 - com[1],
             g.ankle_height_m - com[2],
         )
+    }
+
+    #[test]
+    fn yawed_ik_puts_the_ankle_there_with_the_foot_flat_and_turned() {
+        let g = geometry();
+        for leg in Leg::BOTH {
+            for yaw in [-0.4, -0.1, 0.0, 0.25, 0.5] {
+                let target = ankle_below(&g, leg, [0.05, -0.02, 0.78]);
+                let q = flat_foot_ik_yawed(&g, leg, &target, yaw).unwrap();
+                let pose = forward(&g, leg, &q);
+                assert!((pose.ankle_m - target).norm() < 1e-12, "{leg:?} {yaw}");
+                assert!(
+                    (pose.foot_rotation - rot_z(yaw)).norm() < 1e-12,
+                    "{leg:?} {yaw}: the foot is flat and turned by the yaw"
+                );
+                assert!((yaw_of(&pose.foot_rotation) - yaw).abs() < 1e-12);
+            }
+        }
     }
 
     #[test]

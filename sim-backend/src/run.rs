@@ -207,6 +207,7 @@ impl Plant {
         for (f, ft) in feet.iter_mut().zip(&t.feet) {
             *f = FootTruth {
                 ankle_m: ft.ankle_m,
+                yaw_rad: ft.yaw_rad,
                 cop_m: ft.cop_m,
                 normal_force_n: ft.normal_force_n,
                 in_contact: u8::from(ft.in_contact),
@@ -222,6 +223,9 @@ impl Plant {
             periods: self.clock.periods,
             com_m: t.com_m,
             com_vel_m_s: t.com_vel_m_s,
+            com_acc_z_m_s2: t.com_acc_z_m_s2,
+            yaw_rad: t.yaw_rad,
+            yaw_rate_rad_s: t.yaw_rate_rad_s,
             cop_m: t.cop_m,
             external_force_n: self.clock.f_ext,
             feet,

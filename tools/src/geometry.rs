@@ -28,8 +28,13 @@ pub fn cop_margin(t: &PlantTruth, g: &Geometry) -> f64 {
         }
         let leg = if i == 0 { Leg::Left } else { Leg::Right };
         let [x0, x1, y0, y1] = g.sole.bounds(leg);
+        // The sole's corners in the foot's frame, turned by the foot's heading.
+        let (s, c) = f.yaw_rad.sin_cos();
         for (dx, dy) in [(x0, y0), (x1, y0), (x1, y1), (x0, y1)] {
-            corners.push([f.ankle_m[0] + dx, f.ankle_m[1] + dy]);
+            corners.push([
+                f.ankle_m[0] + c * dx - s * dy,
+                f.ankle_m[1] + s * dx + c * dy,
+            ]);
         }
     }
     signed_distance(&hull(corners), t.cop_m)
@@ -141,5 +146,26 @@ mod tests {
             let b = theirs.signed_distance([x, y]);
             assert!((a - b).abs() < 1e-12, "({x}, {y}): {a} vs {b}");
         }
+    }
+
+    #[test]
+    fn a_turned_foot_turns_its_support_polygon() {
+        // The left foot alone, turned a quarter turn: its toe points along +y, so a CoP at the
+        // toe's distance along +y sits on the boundary, and the same distance along +x (beyond
+        // the sole's half-width) lies outside by the difference.
+        let g = keel_robot::RobotConfig::reference().geometry;
+        let mut t = PlantTruth::default();
+        t.feet[0].in_contact = 1;
+        t.feet[0].yaw_rad = std::f64::consts::FRAC_PI_2;
+        t.cop_m = [0.0, g.sole.front_m];
+        assert!(cop_margin(&t, &g).abs() < 1e-12, "{}", cop_margin(&t, &g));
+        t.cop_m = [g.sole.front_m, 0.0];
+        let outside = g.sole.inner_m - g.sole.front_m; // +x of the turned foot is its inner side
+        assert!(g.sole.front_m > g.sole.inner_m);
+        assert!(
+            (cop_margin(&t, &g) - outside).abs() < 1e-12,
+            "{}",
+            cop_margin(&t, &g)
+        );
     }
 }

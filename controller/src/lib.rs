@@ -13,3 +13,4 @@ pub mod robust;
 pub mod run;
 pub mod stepping;
 pub mod support;
+pub mod walk;

@@ -19,8 +19,8 @@ use crate::mpc::{Mpc, MpcInput, MpcPlan, MpcStatus};
 use ipc_types::ring::ShmRing;
 use ipc_types::services as svc;
 use ipc_types::{
-    ControllerMode, ControllerTelemetry, Header, JointCommandSample, JointStateSample, JointStatus,
-    MAX_JOINTS,
+    CommandAck, ControllerMode, ControllerTelemetry, Header, JointCommandSample, JointStateSample,
+    JointStatus, MAX_JOINTS, RobotState, VelocityCommand,
 };
 use keel_robot::RobotConfig;
 
@@ -44,8 +44,8 @@ pub enum RunError {
     /// The MPC cannot be built.
     #[error("MPC: {0}")]
     Mpc(#[from] crate::mpc::MpcError),
-    /// The MPC thread could not be started.
-    #[error("starting the MPC thread: {0}")]
+    /// The MPC or the command thread could not be started.
+    #[error("starting a thread: {0}")]
     Thread(std::io::Error),
 }
 
@@ -203,6 +203,57 @@ pub struct Tick {
     q: [f64; MAX_JOINTS],
     qd: [f64; MAX_JOINTS],
     tau: [f64; MAX_JOINTS],
+    commands: Option<triple_buffer::Output<VelocityCommand>>,
+    state: RobotState,
+}
+
+/// The command thread's end of the velocity-command hand-off: it receives from the command
+/// service (receiving may allocate, so never on the tick thread), hands the newest command to
+/// the tick through a triple buffer and acknowledges it.
+pub struct CommandWorker {
+    input: triple_buffer::Input<VelocityCommand>,
+    acks: u64,
+}
+
+/// A velocity-command hand-off: the worker's end and the tick's.
+pub fn command_link() -> (CommandWorker, triple_buffer::Output<VelocityCommand>) {
+    let (input, output) = triple_buffer::triple_buffer(&VelocityCommand::default());
+    (CommandWorker { input, acks: 0 }, output)
+}
+
+impl CommandWorker {
+    /// Polls the command service on `instance` every 2 ms until `stop`: each new command goes
+    /// to the tick, then its ack to [`svc::CMD_VEL_ACK`] (once the ack is readable the next
+    /// tick acts on the command).
+    pub fn run(
+        mut self,
+        instance: &str,
+        stop: &std::sync::atomic::AtomicBool,
+    ) -> Result<(), svc::IpcError> {
+        let node = svc::node(instance)?;
+        let subscriber = svc::CommandSubscriber::open(&node)?;
+        let acks = svc::BoardWriter::<CommandAck>::open(&node, svc::CMD_VEL_ACK)?;
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            match subscriber.newest() {
+                Ok(Some(cmd)) => {
+                    self.input.write(cmd);
+                    self.acks += 1;
+                    acks.write(CommandAck {
+                        header: Header {
+                            seq: self.acks,
+                            stamp_ns: ipc_types::monotonic_ns(),
+                        },
+                        source_id: cmd.source_id,
+                        command_seq: cmd.header.seq,
+                    });
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!("velocity commands: {e}"),
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        Ok(())
+    }
 }
 
 impl Tick {
@@ -229,7 +280,19 @@ impl Tick {
             q: [0.0; MAX_JOINTS],
             qd: [0.0; MAX_JOINTS],
             tau: [0.0; MAX_JOINTS],
+            commands: None,
+            state: RobotState::default(),
         })
+    }
+
+    /// Attaches the tick's end of the velocity-command hand-off.
+    pub fn attach_commands(&mut self, commands: triple_buffer::Output<VelocityCommand>) {
+        self.commands = Some(commands);
+    }
+
+    /// The robot state of the last step.
+    pub fn robot_state(&self) -> &RobotState {
+        &self.state
     }
 
     /// Attaches the tick thread's end of the MPC hand-off (with `kind = "mpc"`).
@@ -272,6 +335,10 @@ impl Tick {
         };
         self.telemetry.tick += 1;
         self.telemetry.state_seq = self.last_state_seq;
+        if let Some(c) = self.commands.as_mut() {
+            let cmd = *c.read();
+            self.ctrl.offer_command(&cmd);
+        }
         if fresh {
             let plan = match self.mpc.as_mut() {
                 Some(link) => {
@@ -301,6 +368,12 @@ impl Tick {
                 Ok(t) => {
                     self.started = true;
                     t.write_to(&mut self.telemetry);
+                    t.write_state(&mut self.state);
+                    self.state.header = Header {
+                        seq: self.telemetry.tick,
+                        stamp_ns: ipc_types::monotonic_ns(),
+                    };
+                    self.state.time_s = self.ctrl.time_s();
                     self.telemetry.fault = ipc_types::FaultCode::None as u32;
                     self.telemetry.fault_joint = 0;
                     self.telemetry.mpc_fallback_ticks += u64::from(t.plan_fallback);
@@ -340,6 +413,7 @@ impl Tick {
             self.telemetry.mode = ControllerMode::Starting as u32;
         }
         self.command.state_seq = self.last_state_seq;
+        self.state.mode = self.telemetry.mode;
         self.started && ControllerMode::from_u32(self.telemetry.mode) != ControllerMode::Fault
     }
 
@@ -374,8 +448,25 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
         svc::STREAM_CAPACITY,
     )?;
 
+    let robot_state = svc::BoardWriter::<RobotState>::open(&node, svc::ROBOT_STATE)?;
+    let robot_state_event = svc::notifier(&node, svc::ROBOT_STATE_EVENT)?;
+
     let mut tick = Tick::new(robot, &params)?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (command_worker, command_output) = command_link();
+    tick.attach_commands(command_output);
+    let command_thread = {
+        let stop = stop.clone();
+        let instance = opts.instance.clone();
+        std::thread::Builder::new()
+            .name("keel-commands".into())
+            .spawn(move || {
+                if let Err(e) = command_worker.run(&instance, &stop) {
+                    tracing::error!("velocity commands unavailable: {e}");
+                }
+            })
+            .map_err(RunError::Thread)?
+    };
     let mut worker_thread = None;
     if params.kind == ControllerKind::Mpc {
         let (mut link, worker) = mpc_link(robot, &params)?;
@@ -462,6 +553,8 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
                 }
             }
         }
+        robot_state.write(*tick.robot_state());
+        let _ = robot_state_event.notify();
         let t = tick.telemetry_mut();
         t.wakeup_latency_ns = latency;
         t.compute_ns = done - wake;
@@ -477,6 +570,7 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     if let Some(h) = worker_thread {
         let _ = h.join();
     }
+    let _ = command_thread.join();
     Ok(())
 }
 

@@ -386,12 +386,35 @@ pub struct ControllerTelemetry {
     pub reserved: u32,
 }
 
-/// Velocity command for the base: the `/cmd_vel` of this system.
+/// Length of a gait name on the wire, bytes (UTF-8, zero-padded).
+pub const GAIT_NAME_LEN: usize = 16;
+
+/// Encodes a gait name for the wire: UTF-8, zero-padded; `None` if longer than
+/// [`GAIT_NAME_LEN`] bytes or if it contains a NUL.
+pub fn gait_name(name: &str) -> Option<[u8; GAIT_NAME_LEN]> {
+    let b = name.as_bytes();
+    if b.len() > GAIT_NAME_LEN || b.contains(&0) {
+        return None;
+    }
+    let mut out = [0u8; GAIT_NAME_LEN];
+    out[..b.len()].copy_from_slice(b);
+    Some(out)
+}
+
+/// Decodes a wire gait name (empty if it is not UTF-8).
+pub fn gait_str(name: &[u8; GAIT_NAME_LEN]) -> &str {
+    let n = name.iter().position(|&c| c == 0).unwrap_or(GAIT_NAME_LEN);
+    core::str::from_utf8(&name[..n]).unwrap_or("")
+}
+
+/// Velocity command for the base: the `/cmd_vel` of this system, published on
+/// [`services::CMD_VEL`] by any number of processes (the newest sample wins). Velocities are in
+/// the robot's heading frame (x forward, y left).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("keel::VelocityCommand")]
 #[repr(C)]
 pub struct VelocityCommand {
-    /// Sequence and timestamp.
+    /// Sequence (per source, from 1) and the sender's `CLOCK_MONOTONIC` stamp.
     pub header: Header,
     /// Forward velocity, m/s.
     pub vx_m_s: f64,
@@ -399,6 +422,96 @@ pub struct VelocityCommand {
     pub vy_m_s: f64,
     /// Yaw rate, rad/s.
     pub yaw_rate_rad_s: f64,
+    /// Gait name ([`gait_name`]); all zeros keeps the gait in use.
+    pub gait: [u8; GAIT_NAME_LEN],
+    /// Who sent it (any number the sender picks, e.g. its process id); echoed in the ack.
+    pub source_id: u64,
+}
+
+/// The controller's acknowledgement of the newest velocity command it took (the blackboard
+/// [`services::CMD_VEL_ACK`]): the tick after this was written acts on that command.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::CommandAck")]
+#[repr(C)]
+pub struct CommandAck {
+    /// Sequence (acks written, from 1) and stamp.
+    pub header: Header,
+    /// The command's `source_id`.
+    pub source_id: u64,
+    /// The command's `header.seq`.
+    pub command_seq: u64,
+}
+
+/// A foot as the robot state reports it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::FootState")]
+#[repr(C)]
+pub struct FootState {
+    /// Ankle position on the ground, odometry frame, m.
+    pub ankle_m: [f64; 2],
+    /// Foot heading, odometry frame, rad.
+    pub yaw_rad: f64,
+    /// 1 if the foot carries weight.
+    pub in_contact: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// Planned footsteps the robot state carries.
+pub const MAX_PLANNED_STEPS: usize = 4;
+
+/// The robot's state at the controller's rate: Keel's `/zmp_state`, the blackboard
+/// [`services::ROBOT_STATE`] (event [`services::ROBOT_STATE_EVENT`] after each write). Positions
+/// are in the controller's odometry frame: origin at the midpoint of the ankles at start, x the
+/// initial heading, z up; m, m/s, rad.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::RobotState")]
+#[repr(C)]
+pub struct RobotState {
+    /// Tick number and stamp.
+    pub header: Header,
+    /// Controller time, s.
+    pub time_s: f64,
+    /// Estimated CoM: x, y, and height above the stance soles, m.
+    pub com_m: [f64; 3],
+    /// Estimated CoM velocity, m/s.
+    pub com_vel_m_s: [f64; 2],
+    /// ZMP estimated from the measured ankle torques, m.
+    pub zmp_m: [f64; 2],
+    /// Capture point, m.
+    pub capture_point_m: [f64; 2],
+    /// Signed distance of the ZMP to the support polygon's boundary, m (positive inside).
+    pub zmp_margin_m: f64,
+    /// Estimated heading, rad.
+    pub heading_rad: f64,
+    /// Estimated yaw rate, rad/s.
+    pub yaw_rate_rad_s: f64,
+    /// The feet, left then right.
+    pub feet: [FootState; 2],
+    /// The next planned footholds: x, y, yaw (m, m, rad); `footstep_count` of them are valid.
+    pub next_footsteps: [[f64; 3]; MAX_PLANNED_STEPS],
+    /// The velocity command being followed after limits: vx, vy, yaw rate (m/s, m/s, rad/s).
+    pub command: [f64; 3],
+    /// The gait in use ([`gait_str`]).
+    pub gait: [u8; GAIT_NAME_LEN],
+    /// Age of the newest command at this tick, s (infinite before the first).
+    pub command_age_s: f64,
+    /// Commands (as received) that the limits clamped, since start.
+    pub commands_clamped: u64,
+    /// Walking and recovery steps completed, since start.
+    pub steps_taken: u64,
+    /// [`ControllerMode`] as u32.
+    pub mode: u32,
+    /// [`Phase`] as u32.
+    pub phase: u32,
+    /// Number of valid `next_footsteps`.
+    pub footstep_count: u32,
+    /// 1 while walking (stepping on command), 0 standing.
+    pub walking: u32,
+    /// 1 if the newest command was clamped.
+    pub command_clamped: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
 }
 
 /// Ground truth of one foot.
@@ -578,7 +691,13 @@ mod tests {
             size_of::<ControllerTelemetry>(),
             16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8 + 8
         );
-        assert_eq!(size_of::<VelocityCommand>(), 16 + 24);
+        assert_eq!(size_of::<VelocityCommand>(), 16 + 24 + 16 + 8);
+        assert_eq!(size_of::<CommandAck>(), 16 + 16);
+        assert_eq!(size_of::<FootState>(), 16 + 8 + 8);
+        assert_eq!(
+            size_of::<RobotState>(),
+            16 + 8 + 24 + 16 * 3 + 8 * 3 + 2 * 32 + 24 * 4 + 24 + 16 + 8 * 3 + 4 * 6
+        );
         assert_eq!(size_of::<FootTruth>(), 24 + 8 + 16 + 8 + 8);
         assert_eq!(
             size_of::<PlantTruth>(),
@@ -587,6 +706,7 @@ mod tests {
         for a in [
             align_of::<ControllerTelemetry>(),
             align_of::<VelocityCommand>(),
+            align_of::<RobotState>(),
             align_of::<PlantTruth>(),
             align_of::<FootTruth>(),
         ] {
@@ -607,6 +727,19 @@ mod tests {
         assert_eq!(Phase::from_u32(9), None);
         assert_eq!(FaultCode::from_u32(6), Some(FaultCode::PostureUnreachable));
         assert_eq!(FaultCode::from_u32(60), None);
+    }
+
+    #[test]
+    fn gait_names_round_trip_and_overlong_ones_are_refused() {
+        let w = gait_name("walk").unwrap();
+        assert_eq!(gait_str(&w), "walk");
+        assert_eq!(gait_str(&[0; GAIT_NAME_LEN]), "");
+        assert_eq!(
+            gait_str(&gait_name("sixteen_bytes_ok").unwrap()),
+            "sixteen_bytes_ok"
+        );
+        assert_eq!(gait_name("seventeen_bytes_x"), None);
+        assert_eq!(gait_name("a\0b"), None);
     }
 
     #[test]

@@ -35,8 +35,17 @@ pub const LOCKSTEP_DONE_EVENT: &str = "keel/lockstep/done/event";
 pub const LOCKSTEP_HOLD: &str = "keel/lockstep/hold";
 /// Event raised after each change of [`LOCKSTEP_HOLD`].
 pub const LOCKSTEP_HOLD_EVENT: &str = "keel/lockstep/hold/event";
-/// Base velocity command (`/cmd_vel`).
+/// Base velocity command (`/cmd_vel`): publish-subscribe of [`crate::VelocityCommand`], any
+/// number of publishers, the controller subscribes.
 pub const CMD_VEL: &str = "keel/cmd_vel";
+/// The controller's [`crate::CommandAck`] of the newest command it took (blackboard).
+pub const CMD_VEL_ACK: &str = "keel/cmd_vel/ack";
+/// The robot state (`/zmp_state`): blackboard of [`crate::RobotState`], written every tick.
+pub const ROBOT_STATE: &str = "keel/robot_state";
+/// Event raised after each write of [`ROBOT_STATE`].
+pub const ROBOT_STATE_EVENT: &str = "keel/robot_state/event";
+/// Publishers [`CMD_VEL`] admits at once.
+pub const MAX_COMMAND_PUBLISHERS: usize = 8;
 
 /// Ring carrying the frames of the emulated CAN bus named `bus` (the part after `shm:`).
 pub fn can_bus_frames(bus: &str) -> String {
@@ -344,4 +353,88 @@ pub fn listener_fd(listener: &Listener<ipc::Service>) -> std::os::fd::RawFd {
 /// blocks: no.
 pub fn drain(listener: &Listener<ipc::Service>) -> bool {
     listener.try_wait(|_| {}).map(|n| n > 0).unwrap_or(false)
+}
+
+type CommandService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+    ipc::Service,
+    crate::VelocityCommand,
+    (),
+>;
+
+/// The [`CMD_VEL`] service (created or opened).
+fn command_service(node: &Node<ipc::Service>) -> Result<CommandService, IpcError> {
+    let name: ServiceName = CMD_VEL
+        .try_into()
+        .map_err(|e| ipc_err("service name", CMD_VEL, e))?;
+    node.service_builder(&name)
+        .publish_subscribe::<crate::VelocityCommand>()
+        .max_publishers(MAX_COMMAND_PUBLISHERS)
+        .max_subscribers(MAX_READERS)
+        .subscriber_max_buffer_size(4)
+        .history_size(1)
+        .open_or_create()
+        .map_err(|e| ipc_err("publish-subscribe", CMD_VEL, e))
+}
+
+/// A publisher of velocity commands. Sending allocates (an iceoryx2 0.10 loan): never call it
+/// from a tick path.
+pub struct CommandPublisher {
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, crate::VelocityCommand, ()>,
+    _service: CommandService,
+}
+
+impl CommandPublisher {
+    /// Opens a publisher on [`CMD_VEL`].
+    pub fn open(node: &Node<ipc::Service>) -> Result<Self, IpcError> {
+        let service = command_service(node)?;
+        let publisher = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc_err("publisher", CMD_VEL, e))?;
+        Ok(Self {
+            publisher,
+            _service: service,
+        })
+    }
+
+    /// Sends `command`.
+    pub fn send(&self, command: crate::VelocityCommand) -> Result<(), IpcError> {
+        self.publisher
+            .send_copy(command)
+            .map(|_| ())
+            .map_err(|e| ipc_err("send", CMD_VEL, e))
+    }
+}
+
+/// A subscriber of velocity commands.
+pub struct CommandSubscriber {
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, crate::VelocityCommand, ()>,
+    _service: CommandService,
+}
+
+impl CommandSubscriber {
+    /// Opens a subscriber on [`CMD_VEL`].
+    pub fn open(node: &Node<ipc::Service>) -> Result<Self, IpcError> {
+        let service = command_service(node)?;
+        let subscriber = service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_err("subscriber", CMD_VEL, e))?;
+        Ok(Self {
+            subscriber,
+            _service: service,
+        })
+    }
+
+    /// The newest command received since the last call, if any (older ones are dropped).
+    pub fn newest(&self) -> Result<Option<crate::VelocityCommand>, IpcError> {
+        let mut newest = None;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => newest = Some(*sample.payload()),
+                Ok(None) => return Ok(newest),
+                Err(e) => return Err(ipc_err("receive", CMD_VEL, e)),
+            }
+        }
+    }
 }

@@ -69,6 +69,10 @@ struct ScenarioSpec {
     /// ignores them, `keel sim` merges them into the config it hands the controller.
     #[serde(default)]
     controller: Option<toml::Table>,
+    /// Velocity commands (`[[command]]`): `keel sim` publishes them; the plant ignores them.
+    #[serde(default)]
+    #[allow(dead_code)]
+    command: Vec<toml::Table>,
 }
 
 /// One validated push: its window and parameters.

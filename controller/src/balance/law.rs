@@ -70,8 +70,26 @@ impl BalanceController {
         let mut used_plan = false;
         let mut plan_fallback = false;
         let (rest, p_target, split, reach, loads) = match support {
+            Support::WalkDouble {
+                stance,
+                from_m,
+                started_s,
+                duration_s,
+            } => {
+                // The CoP glides from where the single support left it to the landed ankle.
+                let to = feet_w[stance as usize];
+                let s = ((now - started_s) / duration_s).clamp(0.0, 1.0);
+                let p = [0, 1].map(|i| from_m[i] + (to[i] - from_m[i]) * s);
+                let t = load_split(p, feet_w[0], feet_w[1]);
+                let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
+                let loads = [t * m.weight_n, (1.0 - t) * m.weight_n];
+                (to, p, split, m.reach, loads)
+            }
             Support::Double | Support::Shift { .. } => {
                 let rest = match support {
+                    Support::Shift {
+                        stance, walk: true, ..
+                    } => self.walk_shift_target(stance),
                     Support::Shift { stance, .. } => self.lift_com_target(stance),
                     _ => m.double_rest(feet_w),
                 };
@@ -101,7 +119,14 @@ impl BalanceController {
             Support::Swing(s) => {
                 let st = other(s.leg) as usize;
                 let a = feet_w[st];
-                let p = if s.lift {
+                let p = if s.walk {
+                    // Walking: the CoP at the stance ankle, plus the capture point's error
+                    // from its planned course ξ_ref = a + o·e^{ω(t − t₀)} fed back.
+                    let e = (m.omega_per_s * (now - s.started_s).max(0.0)).exp();
+                    let k = 1.0 + m.params.walking.dcm_gain_per_s / m.omega_per_s;
+                    let xi = est.capture_point_m;
+                    [0, 1].map(|i| a[i] + k * (xi[i] - (a[i] + s.offset_m[i] * e)))
+                } else if s.lift {
                     // Over the stance foot; in the lowering ramp, already towards the middle
                     // (the CoP at the stance sole's inner edge gives the return a head start).
                     let target = if s.phase(now) > 1.0 - LIFT_RAMP {

@@ -47,11 +47,12 @@ mod swing;
 pub mod telemetry;
 #[cfg(test)]
 mod tests;
+mod walking;
 
 pub use crate::gains::{PdGains, StanceGains};
 pub use params::{BalanceParams, ControllerKind, FootLift, VelocitySource};
 pub use statics::{ankle_torques_for_cop, knee_torque_for_load, load_split, loaded_cop_offset};
-pub use telemetry::{BalanceTelemetry, Phase};
+pub use telemetry::{BalanceTelemetry, Phase, WalkTelemetry};
 
 use crate::estimator::{StanceError, StanceEstimator, VelocityFilter};
 use crate::lipm::{Lipm, LipmError};
@@ -238,6 +239,9 @@ pub struct BalanceController {
     /// The left foot's weight share the last double-support command asked the knees for.
     commanded_share: Option<f64>,
     mpc_state: MpcState,
+    walk: walking::WalkState,
+    /// The CoP the last tick commanded, world, m.
+    last_p_des: [f64; 2],
 }
 
 /// What the last tick estimated, for the MPC problem.
@@ -319,6 +323,8 @@ impl BalanceController {
             lift_done: false,
             commanded_share: None,
             mpc_state: MpcState::default(),
+            walk: walking::WalkState::new(&params.walking),
+            last_p_des: [0.0; 2],
         })
     }
 
@@ -444,10 +450,12 @@ impl BalanceController {
         self.feet_w = feet_w;
         self.odometry_started = true;
         self.time_s += dt_s;
+        self.advance_command(dt_s);
 
         let est = self.estimate(q, qd, tau, &kin, com, contact, dt_s)?;
         let support = self.advance_support(&est, &kin, q);
         let cop = self.cop_command(support, &est, plan);
+        self.last_p_des = cop.p_des_m;
         // (With the contact this tick started with: the share the next ZMP estimate assumes.)
         self.commanded_share =
             (contact == [true, true]).then_some(cop.loads_n[0] / self.model.weight_n);
@@ -516,6 +524,28 @@ impl BalanceController {
             steps_taken: self.steps_taken,
             used_plan: cop.used_plan,
             plan_fallback: cop.plan_fallback,
+            walk: self.walk_telemetry(kin),
+        }
+    }
+}
+
+impl BalanceController {
+    /// Walking, command and feet for the telemetry. allocates: no.
+    fn walk_telemetry(&self, kin: &estimate::Kinematics) -> telemetry::WalkTelemetry {
+        let f = &self.walk.filter;
+        let (next_footsteps, footstep_count) = self.planned_footsteps();
+        telemetry::WalkTelemetry {
+            walking: self.walk.active,
+            command: f.applied,
+            gait: self.walk.gaits.name(self.walk.gait_index),
+            command_age_s: f.age_s(self.time_s),
+            command_clamped: f.clamped,
+            commands_clamped: f.clamped_count,
+            feet_m: self.feet_w,
+            feet_yaw_rad: kin.yaw,
+            contact: self.support.contact(),
+            next_footsteps,
+            footstep_count,
         }
     }
 }

@@ -7,6 +7,7 @@ use crate::mpc::MpcParams;
 use crate::observer::ObserverParams;
 use crate::robust::RobustParams;
 use crate::stepping::SteppingParams;
+use crate::walk::WalkParams;
 use keel_daemon::RealtimeConfig;
 use keel_robot::check::Fields;
 use keel_robot::{ConfigError, JointKind, Leg, RobotConfig, parse_section};
@@ -119,6 +120,8 @@ pub struct BalanceParams {
     pub mpc: MpcParams,
     /// A scripted foot lift; none by default.
     pub foot_lift: Option<FootLift>,
+    /// Walking on velocity commands.
+    pub walking: WalkParams,
 }
 
 impl Default for BalanceParams {
@@ -145,6 +148,7 @@ impl Default for BalanceParams {
             robust: RobustParams::default(),
             mpc: MpcParams::default(),
             foot_lift: None,
+            walking: WalkParams::default(),
         }
     }
 }
@@ -221,6 +225,8 @@ impl BalanceParams {
         self.observer.validate(&f.sub("observer"))?;
         self.robust.validate(&f.sub("robust"))?;
         self.mpc.validate(&f.sub("mpc"))?;
+        self.walking
+            .validate(&f.sub("walking"), self.stepping.min_foot_separation_m)?;
         if let Some(l) = &self.foot_lift {
             let lift = f.sub("foot_lift");
             lift.non_negative("at_s", l.at_s)?;

@@ -48,6 +48,10 @@ pub struct Swing {
     pub to_m: [f64; 2],
     /// The last reachable IK solution of the swing leg.
     pub last_q: LegAngles,
+    /// A walking step (else a capture step or a lift).
+    pub walk: bool,
+    /// Walking: the capture point's planned offset from the stance ankle at the start, m.
+    pub offset_m: [f64; 2],
 }
 
 impl Swing {
@@ -62,22 +66,36 @@ impl Swing {
 pub enum Support {
     /// Both feet on the ground, balancing.
     Double,
-    /// Moving the CoM over `stance` before a foot lift.
+    /// Moving the CoM over `stance` before a foot lift or the first walking step.
     Shift {
         /// The foot that will stand.
         stance: Leg,
         /// When the shift began, s.
         since_s: f64,
+        /// The first step of a walk follows (else a foot lift).
+        walk: bool,
     },
     /// A foot in the air.
     Swing(Swing),
+    /// Walking: both feet down while the CoP moves from where the last single support left it
+    /// to the ankle that just landed.
+    WalkDouble {
+        /// The foot that landed (the next stance foot).
+        stance: Leg,
+        /// The CoP at touchdown, world, m.
+        from_m: [f64; 2],
+        /// Touchdown time, s.
+        started_s: f64,
+        /// Its duration, s.
+        duration_s: f64,
+    },
 }
 
 impl Support {
     /// Which feet carry weight.
     pub fn contact(&self) -> [bool; 2] {
         match self {
-            Support::Double | Support::Shift { .. } => [true, true],
+            Support::Double | Support::Shift { .. } | Support::WalkDouble { .. } => [true, true],
             Support::Swing(s) => {
                 let mut c = [true, true];
                 c[s.leg as usize] = false;
@@ -89,7 +107,7 @@ impl Support {
     /// The phase as telemetry reports it.
     pub fn phase(&self) -> Phase {
         match self {
-            Support::Double => Phase::Double,
+            Support::Double | Support::WalkDouble { .. } => Phase::Double,
             Support::Shift { .. } => Phase::Shift,
             Support::Swing(s) if s.lift => Phase::Lift,
             Support::Swing(_) => Phase::Step,
@@ -120,6 +138,14 @@ impl BalanceController {
                     return Support::Shift {
                         stance: other(l.leg),
                         since_s: now,
+                        walk: false,
+                    };
+                }
+                if let Some(stance) = self.walk_start() {
+                    return Support::Shift {
+                        stance,
+                        since_s: now,
+                        walk: true,
                     };
                 }
                 if !sp.enabled || now - self.last_touchdown_s < sp.settle_s {
@@ -145,14 +171,39 @@ impl BalanceController {
                 };
                 Support::Swing(self.new_swing(leg, false, now, q))
             }
-            Support::Shift { stance, since_s } => {
-                let a = self.lift_com_target(stance);
+            Support::Shift {
+                stance,
+                since_s,
+                walk,
+            } => {
+                let a = if walk {
+                    self.walk_shift_target(stance)
+                } else {
+                    self.lift_com_target(stance)
+                };
                 let (c, v) = (est.com_m, est.com_vel_m_s);
                 let d = (c[0] - a[0]).hypot(c[1] - a[1]);
                 if (d < SHIFT_DONE_M && v[0].hypot(v[1]) < SHIFT_DONE_M_S)
                     || now - since_s > SHIFT_TIMEOUT_S
                 {
-                    Support::Swing(self.new_swing(other(stance), true, now, q))
+                    if walk {
+                        self.walk.active = true;
+                        Support::Swing(self.walk_swing(other(stance), now, q))
+                    } else {
+                        Support::Swing(self.new_swing(other(stance), true, now, q))
+                    }
+                } else {
+                    self.support
+                }
+            }
+            Support::WalkDouble {
+                stance,
+                started_s,
+                duration_s,
+                ..
+            } => {
+                if now - started_s >= duration_s {
+                    Support::Swing(self.walk_swing(other(stance), now, q))
                 } else {
                     self.support
                 }
@@ -170,6 +221,9 @@ impl BalanceController {
                     self.lift_done = true;
                 } else {
                     self.steps_taken += 1;
+                }
+                if s.walk {
+                    return self.walk_touchdown(s.leg, now);
                 }
                 Support::Double
             }
@@ -193,6 +247,8 @@ impl BalanceController {
             from_m: self.feet_w[leg as usize],
             to_m: self.feet_w[leg as usize],
             last_q: self.model.estimator.leg_angles(q, leg),
+            walk: false,
+            offset_m: [0.0; 2],
         }
     }
 

@@ -33,7 +33,9 @@ impl BalanceController {
         let now = self.time_s;
         let phase = s.phase(now).max(0.0);
         let stance = other(s.leg) as usize;
-        if !s.lift && phase < sp.replan_until {
+        if s.walk && phase < sp.replan_until {
+            s.to_m = self.walk_foothold(&s, est, cop);
+        } else if !s.lift && phase < sp.replan_until {
             let t_rem = (s.duration_s - (now - s.started_s)).max(0.0) + sp.landing_delay_s;
             let (xi, p, f, w) = (est.capture_point_m, cop.p_des_m, est.force_n, m.omega_per_s);
             let xi_pred = stepping::predict_capture_point(xi, p, f, w, m.mass_kg, t_rem);
@@ -109,6 +111,8 @@ mod tests {
             from_m: ctrl.feet_w[1],
             to_m: ctrl.feet_w[1],
             last_q: ctrl.model.estimator.leg_angles(&q, Leg::Right),
+            walk: false,
+            offset_m: [0.0; 2],
         };
         let cop = ctrl.cop_command(Support::Swing(swing), &est, None);
         let (support, angles) = ctrl.plan_swing(Support::Swing(swing), &est, &cop, &kin);

@@ -1,6 +1,6 @@
 //! What one balance tick estimated and decided, and how it goes into the wire telemetry.
 
-use ipc_types::ControllerTelemetry;
+use ipc_types::{ControllerTelemetry, FootState, RobotState};
 
 /// What one tick estimated and decided, support frame (see [`crate::estimator`]), SI units.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -38,6 +38,35 @@ pub struct BalanceTelemetry {
     pub used_plan: bool,
     /// This tick wanted an MPC plan (kind = mpc, double support) but had none usable.
     pub plan_fallback: bool,
+    /// Walking and the feet.
+    pub walk: WalkTelemetry,
+}
+
+/// Walking, the command and the feet, for the robot state.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct WalkTelemetry {
+    /// Stepping on command.
+    pub walking: bool,
+    /// The velocity followed after limits and acceleration: vx, vy (m/s), yaw rate (rad/s).
+    pub command: [f64; 3],
+    /// The gait in use (wire name).
+    pub gait: [u8; ipc_types::GAIT_NAME_LEN],
+    /// Age of the newest command, s (infinite before the first).
+    pub command_age_s: f64,
+    /// The newest command was clamped.
+    pub command_clamped: bool,
+    /// Commands clamped since start.
+    pub commands_clamped: u64,
+    /// Ankles on the ground (odometry), m; headings, rad; which carry weight.
+    pub feet_m: [[f64; 2]; 2],
+    /// Foot headings, rad.
+    pub feet_yaw_rad: [f64; 2],
+    /// Feet carrying weight.
+    pub contact: [bool; 2],
+    /// The next footholds x, y, yaw; `footstep_count` valid.
+    pub next_footsteps: [[f64; 3]; 2],
+    /// Valid `next_footsteps`.
+    pub footstep_count: u32,
 }
 
 pub use ipc_types::Phase;
@@ -57,5 +86,37 @@ impl BalanceTelemetry {
         t.observer_force_n = self.observer_force_n;
         t.phase = self.phase as u32;
         t.steps_taken = self.steps_taken;
+    }
+
+    /// Fills the robot state (the loop fills header, time and mode). allocates: no.
+    pub fn write_state(&self, s: &mut RobotState) {
+        let w = &self.walk;
+        s.com_m = [self.com_m[0], self.com_m[1], self.com_height_m];
+        s.com_vel_m_s = self.com_vel_m_s;
+        s.zmp_m = self.zmp_estimated_m;
+        s.capture_point_m = self.capture_point_m;
+        s.zmp_margin_m = self.zmp_margin_m;
+        // The pelvis keeps the odometry frame's heading (turning is not implemented yet).
+        s.heading_rad = 0.0;
+        s.yaw_rate_rad_s = 0.0;
+        for i in 0..2 {
+            s.feet[i] = FootState {
+                ankle_m: w.feet_m[i],
+                yaw_rad: w.feet_yaw_rad[i],
+                in_contact: u32::from(w.contact[i]),
+                reserved: 0,
+            };
+        }
+        s.next_footsteps = [[0.0; 3]; ipc_types::MAX_PLANNED_STEPS];
+        s.next_footsteps[..2].copy_from_slice(&w.next_footsteps);
+        s.footstep_count = w.footstep_count;
+        s.command = w.command;
+        s.gait = w.gait;
+        s.command_age_s = w.command_age_s;
+        s.commands_clamped = w.commands_clamped;
+        s.command_clamped = u32::from(w.command_clamped);
+        s.steps_taken = u64::from(self.steps_taken);
+        s.phase = self.phase as u32;
+        s.walking = u32::from(w.walking);
     }
 }

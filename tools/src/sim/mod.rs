@@ -185,7 +185,22 @@ impl Setup {
         let controller = keel_controller::balance::BalanceParams::from_robot(&robot)?;
         let (effective, bus_name, bus_line) = choose_bus(&robot_text, &robot, args.bus)?;
         let rate_hz = keel_hal::config::HalConfig::from_robot(&robot)?.rate_hz;
-        let events = events::parse(&args.at, rate_hz)?;
+        let mut events = events::parse(&args.at, rate_hz)?;
+        if let Some(t) = &scenario_text {
+            let gaits: Vec<String> = controller
+                .walking
+                .gaits
+                .iter()
+                .map(|g| g.name.clone())
+                .collect();
+            events.extend(events::velocity_events(
+                t,
+                &scenario_origin,
+                duration_s,
+                rate_hz,
+                &gaits,
+            )?);
+        }
 
         let instance = args
             .instance
@@ -402,6 +417,12 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
             .with_context(|| format!("creating {}", p.display()))?;
     }
     let mut events = events::Events::new(&setup.instance, setup.events.clone(), args.lockstep)?;
+    // Opened before the controller starts: the board then outlives it, with its last state.
+    let state_node = ipc_types::services::node(&setup.instance)?;
+    let robot_state = ipc_types::services::BoardReader::<ipc_types::RobotState>::open(
+        &state_node,
+        ipc_types::services::ROBOT_STATE,
+    )?;
     let started = Instant::now();
     let mut daemons = start_daemons(&setup, cpu, &mut monitor)?;
     let end = watch(
@@ -426,7 +447,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     if let End::Failed(f) = end {
         bail!("{f}\n(logs in {})", setup.run_dir.display());
     }
-    let rep = SimReport::new(&setup, args, &monitor, wall_s, cpu)?;
+    let rep = SimReport::new(&setup, args, &monitor, wall_s, cpu, &robot_state.read())?;
     if args.quiet {
     } else if args.json {
         println!("{}", serde_json::to_string(&rep)?);

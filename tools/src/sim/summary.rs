@@ -64,8 +64,23 @@ pub struct SimReport {
     pub controller_fault: bool,
     /// What the controller's last fault was (the check and the joint or leg it names).
     pub controller_fault_reason: Option<String>,
-    /// Capture steps the controller completed.
+    /// Steps the controller completed (walking and capture steps).
     pub steps_taken: u32,
+    /// CoM at the end, x and y (plant truth), m.
+    pub final_com_m: [f64; 2],
+    /// Pelvis heading at the end (plant truth), rad.
+    pub final_yaw_rad: f64,
+    /// Ground path length of the CoM (plant truth, averaged over 1 s windows so that the sway
+    /// of each step does not count), m.
+    pub distance_m: f64,
+    /// `distance_m` over the simulated time, m/s.
+    pub mean_speed_m_s: f64,
+    /// Velocity commands the controller clamped to its limits.
+    pub commands_clamped: u64,
+    /// CoM speed at the end (plant truth), m/s.
+    pub final_speed_m_s: f64,
+    /// The controller was still walking (stepping on command) at the end.
+    pub walking_at_end: bool,
     /// Feet that left the ground (plant truth).
     pub lift_offs: u32,
     /// Feet that landed (plant truth).
@@ -107,7 +122,9 @@ impl SimReport {
         m: &Monitor,
         wall_s: f64,
         cpu: Option<usize>,
+        state: &ipc_types::RobotState,
     ) -> anyhow::Result<Self> {
+        let distance_m = path_length_1s(&m.points);
         let truth = m
             .last_truth
             .context("the plant published no ground truth")?;
@@ -147,6 +164,17 @@ impl SimReport {
             controller_fault: fault && truth.fell == 0,
             controller_fault_reason: fault_reason(&setup.robot, tel.fault, tel.fault_joint),
             steps_taken: tel.steps_taken,
+            final_com_m: [truth.com_m[0], truth.com_m[1]],
+            final_yaw_rad: truth.yaw_rad,
+            distance_m,
+            mean_speed_m_s: if truth.sim_time_s > 0.0 {
+                distance_m / truth.sim_time_s
+            } else {
+                0.0
+            },
+            commands_clamped: state.commands_clamped,
+            final_speed_m_s: truth.com_vel_m_s[0].hypot(truth.com_vel_m_s[1]),
+            walking_at_end: state.walking != 0,
             lift_offs: m.lift_offs,
             touchdowns: m.touchdowns,
             last_touchdown_s: m.last_touchdown_s,
@@ -168,6 +196,29 @@ impl SimReport {
             cpu,
         })
     }
+}
+
+/// Path length of the CoM through the means of consecutive 1 s windows (plus the ends), m.
+fn path_length_1s(points: &[crate::report::TruthPoint]) -> f64 {
+    let Some(first) = points.first() else {
+        return 0.0;
+    };
+    let mut anchors = vec![first.com];
+    let (mut sum, mut n, mut window_end) = ([0.0; 2], 0.0, first.t + 1.0);
+    for p in points {
+        if p.t >= window_end && n > 0.0 {
+            anchors.push([sum[0] / n, sum[1] / n]);
+            (sum, n) = ([0.0; 2], 0.0);
+            window_end += 1.0;
+        }
+        sum = [sum[0] + p.com[0], sum[1] + p.com[1]];
+        n += 1.0;
+    }
+    anchors.push(points[points.len() - 1].com);
+    anchors
+        .windows(2)
+        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
+        .sum()
 }
 
 /// A fault code from telemetry in words, naming the joint or leg.

@@ -1,0 +1,132 @@
+//! Walking on command through the real processes (plant, hal, controller over the shared-memory
+//! CAN bus), in lockstep: each scenario in `tests/scenarios/walk_*.toml` scripts velocity
+//! commands that `keel sim` publishes on the command service (re-sent every 0.25 s of simulated
+//! time, as a teleop would), checked from `keel sim --json` against plant truth.
+
+use keel_tests::{SimRun, keel_sim, scenario};
+
+fn run(file: &str, duration_s: f64) -> SimRun {
+    let path = scenario(file);
+    let d = duration_s.to_string();
+    keel_sim(
+        file,
+        &[
+            "--lockstep",
+            "--bus",
+            "shm",
+            "--duration",
+            &d,
+            "--scenario",
+            path.to_str().unwrap(),
+        ],
+    )
+}
+
+fn final_com(r: &SimRun) -> [f64; 2] {
+    let c = &r.report["final_com_m"];
+    [c[0].as_f64().unwrap(), c[1].as_f64().unwrap()]
+}
+
+/// No fall, no fault, no watchdog trip, the CoP never left the true support polygon.
+fn walked_safely(r: &SimRun, file: &str) {
+    let rep = &r.report;
+    assert!(!r.bool("fell"), "{file}: {rep}");
+    assert!(!r.bool("controller_fault"), "{file}: {rep}");
+    assert_eq!(r.f64("watchdog_trips"), 0.0, "{file}: {rep}");
+    assert!(r.f64("zmp_margin_min_m") > 0.0, "{file}: {rep}");
+}
+
+/// Ends standing: no longer walking and the CoM (truth) slower than 5 cm/s.
+fn stands_at_the_end(r: &SimRun, file: &str) {
+    let rep = &r.report;
+    assert!(!r.bool("walking_at_end"), "{file}: still walking: {rep}");
+    assert!(r.f64("final_speed_m_s") < 0.05, "{file}: {rep}");
+}
+
+#[test]
+fn walks_10_m_straight_at_the_walk_gaits_speed() {
+    // 0.375 m/s from 1 s to 28 s: the acceleration limit delays the start and the stop alike,
+    // so the commanded distance is 0.375 · 27 = 10.125 m.
+    let file = "walk_10m.toml";
+    let r = run(file, 32.0);
+    walked_safely(&r, file);
+    stands_at_the_end(&r, file);
+    let [x, y] = final_com(&r);
+    let commanded = 0.375 * 27.0;
+    assert!(
+        (x - commanded).abs() < 0.05 * commanded,
+        "{x} m of {commanded}: {}",
+        r.report
+    );
+    assert!(y.abs() < 0.2, "lateral drift {y} m: {}", r.report);
+    // 1.25 steps per second for about 27 s.
+    let steps = r.f64("steps_taken");
+    assert!(
+        (30.0..=40.0).contains(&steps),
+        "{steps} steps: {}",
+        r.report
+    );
+    assert_eq!(r.f64("commands_clamped"), 0.0, "{}", r.report);
+}
+
+#[test]
+fn starts_stops_speeds_up_slows_down_and_walks_backwards_and_sideways() {
+    // (file, duration, expected final x, y, tolerance as a fraction of the distance)
+    let cases: [(&str, f64, [f64; 2], f64); 4] = [
+        // 0.3 m/s for 5 s, then standing still within 2 s of the zero command.
+        ("walk_start_stop.toml", 8.0, [1.5, 0.0], 0.1),
+        // 0.15 · 4 + 0.375 · 5 + 0.15 · 4 (acceleration lags cancel pairwise).
+        ("walk_speed_change.toml", 17.0, [3.075, 0.0], 0.1),
+        ("walk_backwards.toml", 9.0, [-0.9, 0.0], 0.1),
+        ("walk_sideways.toml", 9.0, [0.0, 0.45], 0.15),
+    ];
+    for (file, duration, expected, tolerance) in cases {
+        let r = run(file, duration);
+        walked_safely(&r, file);
+        stands_at_the_end(&r, file);
+        let c = final_com(&r);
+        let d = expected[0].hypot(expected[1]);
+        let e = (c[0] - expected[0]).hypot(c[1] - expected[1]);
+        assert!(
+            e < tolerance * d,
+            "{file}: ended at {c:?}, expected {expected:?}: {}",
+            r.report
+        );
+    }
+}
+
+#[test]
+fn a_teleop_that_goes_quiet_stops_the_robot() {
+    // 0.3 m/s for 3 s, then nothing: after the 0.5 s timeout the target is zero; the robot
+    // decelerates, closes its feet and stands.
+    let file = "walk_teleop_timeout.toml";
+    let r = run(file, 7.0);
+    walked_safely(&r, file);
+    stands_at_the_end(&r, file);
+    let [x, _] = final_com(&r);
+    // It went 0.3 m/s · (3 s + the 0.5 s timeout) ≈ 1.05 m, then stopped.
+    assert!((x - 1.05).abs() < 0.15, "{x}: {}", r.report);
+}
+
+#[test]
+fn pushes_while_walking_are_absorbed_by_the_next_steps() {
+    for file in ["walk_push_side.toml", "walk_push_behind.toml"] {
+        let r = run(file, 15.0);
+        walked_safely(&r, file);
+        stands_at_the_end(&r, file);
+        // Walking went on: 0.3 m/s for 11 s.
+        let [x, y] = final_com(&r);
+        assert!((x - 3.3).abs() < 0.3, "{file}: x {x}: {}", r.report);
+        assert!(y.abs() < 0.2, "{file}: y {y}: {}", r.report);
+    }
+}
+
+#[test]
+fn gait_changes_while_walking_keep_the_speed_and_the_balance() {
+    let file = "walk_gait_change.toml";
+    let r = run(file, 20.0);
+    walked_safely(&r, file);
+    stands_at_the_end(&r, file);
+    let [x, _] = final_com(&r);
+    assert!((x - 0.2 * 16.0).abs() < 0.05 * 3.2, "{x}: {}", r.report);
+}

@@ -3,7 +3,8 @@
 //! commands that `keel sim` publishes on the command service (re-sent every 0.25 s of simulated
 //! time, as a teleop would), checked from `keel sim --json` against plant truth.
 
-use keel_tests::{SimRun, keel_sim, scenario};
+use keel_tests::{SimRun, keel, keel_sim, scenario, sim_lock, unique_instance};
+use std::time::{Duration, Instant};
 
 fn run(file: &str, duration_s: f64) -> SimRun {
     let path = scenario(file);
@@ -129,4 +130,61 @@ fn gait_changes_while_walking_keep_the_speed_and_the_balance() {
     stands_at_the_end(&r, file);
     let [x, _] = final_com(&r);
     assert!((x - 0.2 * 16.0).abs() < 0.05 * 3.2, "{x}: {}", r.report);
+}
+
+#[test]
+fn keel_teleop_drives_a_running_simulation_and_keel_state_shows_it() {
+    // In real time, as a user would: `keel sim` in one terminal, `keel teleop` in another.
+    let _lock = sim_lock();
+    let instance = unique_instance("teleop");
+    let sim = keel()
+        .args(["sim", "--bus", "shm", "--duration", "10", "--json"])
+        .args(["--instance", &instance])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the controller's first state.
+    let started = Instant::now();
+    loop {
+        let out = keel()
+            .args(["state", "--json", "--count", "1", "--instance", &instance])
+            .output()
+            .unwrap();
+        let line = String::from_utf8_lossy(&out.stdout);
+        if line.contains("\"seq\"") {
+            let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+            assert_eq!(v["walking"], false, "{v}");
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "no robot state"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let teleop = keel()
+        .args([
+            "teleop",
+            "--vx",
+            "0.3",
+            "--for",
+            "3",
+            "--instance",
+            &instance,
+        ])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&teleop.stderr);
+    assert!(teleop.status.success(), "{said}");
+    assert!(said.contains("the controller takes the commands"), "{said}");
+    let out = sim.wait_with_output().unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!("{e}: {}", String::from_utf8_lossy(&out.stderr));
+    });
+    assert_eq!(report["fell"], false, "{report}");
+    // 3 s at up to 0.3 m/s (a real-time run on a shared machine starts when it can).
+    let x = report["final_com_m"][0].as_f64().unwrap();
+    assert!(x > 0.3, "walked {x} m: {report}");
+    assert!(report["steps_taken"].as_f64().unwrap() >= 2.0, "{report}");
 }

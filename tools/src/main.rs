@@ -1,11 +1,13 @@
 //! `keel`: the Keel command line. `keel sim` launches a simulated robot; `keel push-sweep` finds
-//! the largest survivable push per direction.
+//! the largest survivable push per direction; `keel teleop` drives a running robot and `keel
+//! state` shows what it reports.
 
 mod candump;
 mod geometry;
 mod report;
 mod sim;
 mod sweep;
+mod teleop;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +28,11 @@ enum Cmd {
     /// Find the largest push the standing robot survives in each direction, beside the LIPM's
     /// analytic ankle and one-step limits.
     PushSweep(sweep::SweepArgs),
+    /// Send a velocity command to a running controller (a `keel sim`, or the robot) until
+    /// Ctrl-C or for `--for` seconds, then a stop.
+    Teleop(teleop::TeleopArgs),
+    /// Print the robot state a running controller publishes.
+    State(teleop::StateArgs),
 }
 
 fn main() {
@@ -34,6 +41,8 @@ fn main() {
         Cmd::Sim(a) => sim::run(a).map(|_| ()),
         Cmd::CandumpCheck(a) => candump::run(a),
         Cmd::PushSweep(a) => sweep::run(a).map(|_| ()),
+        Cmd::Teleop(a) => teleop::run(a),
+        Cmd::State(a) => teleop::state(a),
     };
     if let Err(e) = result {
         eprintln!("keel: {e:#}");

@@ -28,7 +28,7 @@ const DIRECTIONS: [&str; 8] = ["px", "pxpy", "py", "nxpy", "nx", "nxny", "ny", "
 /// The push moves the robot, it does not fall, and it comes back: within a tenth of the
 /// excursion (at least 0.5 mm) of where it stood before the push, within `within_s`, with an
 /// overshoot below 30 % of the excursion (well damped) and below the 5 cm of the checklist.
-fn impulse_recovers(file: &str, within_s: f64, extra: &[&str]) {
+fn impulse_recovers(file: &str, within_s: f64, extra: &[&str]) -> SimRun {
     let r = run(file, 5.0, extra);
     let rep = &r.report;
     survives_the_push(&r, file);
@@ -39,6 +39,7 @@ fn impulse_recovers(file: &str, within_s: f64, extra: &[&str]) {
     assert!(rec > 0.0, "{file}: never left the recovery band: {rep}");
     let (excursion, overshoot) = (r.f64("max_excursion_m"), r.f64("overshoot_m"));
     assert!(overshoot < 0.3 * excursion, "{file}: {rep}");
+    r
 }
 
 /// No fall, no fault, the push moved the robot measurably, the overshoot stays below the
@@ -79,17 +80,17 @@ fn impulse_50_n_for_100_ms_in_8_directions_recovers_within_2_s() {
     }
 }
 
-/// The MPC today survives these pushes but does not yet settle: after a push it swings through
-/// rest to about the excursion on the other side and comes back slowly (1–4 s, in some
-/// directions not within the 5 s run), so only survival is asserted here until its
-/// reformulation (see docs/results.md).
+/// The same pushes with `--controller mpc` recover as with the LQR: within 2 s, well damped.
+/// (Before its first interval was the MPC period and the plan's ZMP took the force estimated
+/// now, the MPC swung through rest and took 1–4 s or longer; docs/mpc-solver.md.) The MPC
+/// thread ran and its plans were tracked, so the recovery is the MPC's.
 #[test]
-fn impulse_50_n_for_100_ms_in_8_directions_is_survived_with_the_mpc() {
+fn impulse_50_n_for_100_ms_in_8_directions_recovers_within_2_s_with_the_mpc() {
     for d in DIRECTIONS {
         let file = format!("impulse_50n_100ms_{d}.toml");
-        let r = run(&file, 5.0, &["--controller", "mpc"]);
-        survives_the_push(&r, &file);
+        let r = impulse_recovers(&file, 2.0, &["--controller", "mpc"]);
         assert!(r.f64("mpc_solves") > 400.0, "{file}: {}", r.report);
+        assert!(r.f64("mpc_fallback_ticks") < 20.0, "{file}: {}", r.report);
     }
 }
 

@@ -86,7 +86,12 @@ impl BalanceController {
                         Some(pt) => {
                             c_ref = pt.com_m;
                             v_ref = pt.com_vel_m_s;
-                            p_ref = pt.zmp_m;
+                            // The ZMP that gives the plan's acceleration under the force
+                            // estimated now (the plan's own ZMP assumes the force it predicted,
+                            // which decays over its horizon: holding that would leave an offset
+                            // under a sustained push).
+                            let w2 = m.omega_per_s * m.omega_per_s;
+                            p_ref = [0, 1].map(|i| pt.com_m[i] - pt.com_acc_m_s2[i] / w2 + fs[i]);
                             used_plan = true;
                         }
                         None => plan_fallback = true,

@@ -56,7 +56,7 @@ pub use telemetry::{BalanceTelemetry, Phase};
 use crate::estimator::{StanceError, StanceEstimator, VelocityFilter};
 use crate::lipm::{Lipm, LipmError};
 use crate::lqr::{Lqr, LqrError, dlqr};
-use crate::mpc::{MpcInput, MpcPlan, halfplanes_of};
+use crate::mpc::{MpcInput, MpcPlan, MpcStep, halfplanes_of};
 use crate::observer::DisturbanceObserver;
 use crate::robust::SlidingMode;
 use crate::support::{ConvexPolygon, FootPlacement};
@@ -324,28 +324,38 @@ impl BalanceController {
         self.time_s
     }
 
-    /// The MPC problem for the state of the last tick: its CoM state and force estimate, the
-    /// double-support polygon and rest point (the MPC thread solves it). allocates: no,
-    /// blocks: no.
+    /// The MPC problem for the state of the last tick: its CoM state and force estimate (decaying
+    /// over the horizon, [`crate::mpc::MpcParams::force_decay_s`]), and at every step the
+    /// double-support polygon and the rest point (standing; the MPC thread solves it).
+    /// allocates: no, blocks: no.
     pub fn mpc_input(&self) -> MpcInput {
         let st = &self.mpc_state;
         let m = &self.model;
+        let mp = &m.params.mpc;
         let polygon = m.support_polygon(&self.feet_w, &st.foot_yaw_rad, [true, true]);
-        let (edges, edge_count) = halfplanes_of(polygon.vertices());
         let rest = m.double_rest(&self.feet_w);
         let w2 = m.omega_per_s * m.omega_per_s;
-        MpcInput {
+        let mut input = MpcInput {
             time_s: st.time_s,
             com_m: st.com_m,
             com_vel_m_s: st.com_vel_m_s,
             com_acc_m_s2: st.com_acc_m_s2,
-            com_ref_m: rest,
-            velocity_ref_m_s: [0.0; 2],
-            zmp_ref_m: [0, 1].map(|i| rest[i] + st.force_n[i] / (m.mass_kg * w2)),
-            edges,
-            edge_count,
             external_force_n: st.force_n,
+            ..MpcInput::default()
         }
+        .with_every_step(MpcStep::at_rest(
+            halfplanes_of(polygon.vertices()),
+            rest,
+            rest,
+        ));
+        // The observer's force as the MPC expects it over the horizon, and the ZMP that holds
+        // the CoM at rest against it.
+        for (k, step) in input.steps[..mp.horizon_steps].iter_mut().enumerate() {
+            let f = mp.predicted_force_n(st.force_n, k + 1);
+            step.external_force_n = f;
+            step.zmp_ref_m = [0, 1].map(|i| rest[i] + f[i] / (m.mass_kg * w2));
+        }
+        input
     }
 
     /// Forgets the velocity and force estimates (call after a gap in the joint data, before

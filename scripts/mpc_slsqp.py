@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
-"""Solve Keel's MPC QP (JSON from `examples/mpc_problem.rs`) with SciPy's SLSQP and compare it
-with clarabel's solution and solve time.
+"""Solve Keel's MPC QP (JSON from `examples/mpc_problem.rs`, its condensed form) with SciPy's
+SLSQP and compare it with Keel's solution and solve time (the active-set solver, cold, timed in
+Rust).
 
-Usage: mpc_slsqp.py problem.json [--repeats 200]
+Usage: mpc_slsqp.py problem.json [--repeats 20] [--no-finite-differences]
 
-The QP is  min ½xᵀPx + qᵀx  s.t.  A·x ≤ b.  SLSQP is timed twice: with the analytic gradient
-and constraint Jacobian, and as SciPy runs it when given none (finite-difference gradients).
+The QP is  min ½xᵀPx + qᵀx (+ constant)  s.t.  A·x ≤ b.  SLSQP is timed twice: with the
+analytic gradient and constraint Jacobian, and as SciPy runs it when given none
+(finite-difference gradients).
 Python balance MPCs that use SLSQP often pose a different problem (a three-state ZMP-input
 model with gravity on the jerk row, box bounds only), whose model is inconsistent
 (docs/models.md), so only Keel's QP is compared.
@@ -24,16 +26,19 @@ from scipy.optimize import minimize
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("problem")
-    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--no-finite-differences", action="store_true")
     args = ap.parse_args()
     with open(args.problem) as f:
         d = json.load(f)
-    P = np.array(d["P"])
-    q = np.array(d["q"])
-    A = np.array(d["A"])
-    b = np.array(d["b"])
-    x_cl = np.array(d["x"])
-    obj_cl = float(d["objective"])
+    qp = d["dense"]
+    P = np.array(qp["P"])
+    q = np.array(qp["q"])
+    A = np.array(qp["A"])
+    b = np.array(qp["b"])
+    keel = d["keel"]["active-set"]
+    x_cl = np.array(keel["x"])
+    obj_cl = float(keel["objective"]) - float(qp["constant"])
 
     def fun(x):
         return 0.5 * x @ P @ x + q @ x
@@ -46,10 +51,11 @@ def main() -> int:
             jac=jac,
             constraints=[{"type": "ineq", "fun": lambda x: b - A @ x, "jac": lambda x: -A}],
         ),
-        "numeric jac (finite differences)": dict(
-            constraints=[{"type": "ineq", "fun": lambda x: b - A @ x}],
-        ),
     }
+    if not args.no_finite_differences:
+        variants["numeric jac (finite differences)"] = dict(
+            constraints=[{"type": "ineq", "fun": lambda x: b - A @ x}],
+        )
     x0 = np.zeros_like(q)
     rows = []
     ok = True
@@ -66,19 +72,19 @@ def main() -> int:
         agree = res.success and abs(obj - obj_cl) < 1e-6 * (1 + abs(obj_cl)) and viol < 1e-6
         ok = ok and (agree or name != "analytic jac")
         rows.append((name, statistics.median(times), obj - obj_cl, dx, viol, res.nit, res.success))
-    t_cl = float(d["solve_time_s"])
-    print(f"Keel MPC QP, horizon {d['horizon']} ({d['n_variables']} variables, "
-          f"{d['n_constraints']} inequalities), {args.repeats} solves each")
-    print(f"{'solver':<34} {'median':>10} {'ratio':>8} {'Δobjective':>12} {'max|Δx|':>10} "
+    t_cl = float(keel["solve_time_cold_s"])
+    print(f"Keel MPC QP, {d['problem']}, horizon {d['horizon']} ({qp['n_variables']} variables, "
+          f"{qp['n_inequalities']} inequalities), {args.repeats} SLSQP solves each")
+    print(f"{'solver':<40} {'median':>10} {'ratio':>8} {'Δobjective':>12} {'max|Δx|':>10} "
           f"{'max viol':>10} {'iter':>5}")
-    print(f"{'clarabel 0.11 (Keel Mpc::solve)':<34} {t_cl * 1e3:>8.3f}ms {1.0:>8.2f} {0.0:>12.2e} "
-          f"{0.0:>10.2e} {'':>10} {d['iterations']:>5}")
+    print(f"{'Keel active-set (cold, Rust)':<40} {t_cl * 1e3:>8.3f}ms {1.0:>8.2f} {0.0:>12.2e} "
+          f"{0.0:>10.2e} {'':>10} {keel['iterations_cold']:>5}")
     for name, t, dobj, dx, viol, nit, success in rows:
         flag = "" if success else "  (not converged)"
-        print(f"{'SLSQP ' + name:<34} {t * 1e3:>8.3f}ms {t / t_cl:>8.2f} {dobj:>12.2e} "
+        print(f"{'SLSQP ' + name:<40} {t * 1e3:>8.3f}ms {t / t_cl:>8.2f} {dobj:>12.2e} "
               f"{dx:>10.2e} {viol:>10.2e} {nit:>5}{flag}")
     if not ok:
-        print("SLSQP (analytic jac) does not agree with clarabel", file=sys.stderr)
+        print("SLSQP (analytic jac) does not agree with Keel", file=sys.stderr)
         return 1
     return 0
 

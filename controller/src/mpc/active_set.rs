@@ -18,6 +18,23 @@
 //! constraint may be added next in this method), which saves the add-then-drop detours when the
 //! active set changes little between solves.
 
+/// `a·b` in four independent sums (no bounds checks, and room for the compiler to vectorise).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for i in 0..4 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
+}
+
 /// Outcome of [`ActiveSet::solve`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum QpOutcome {
@@ -237,10 +254,11 @@ impl ActiveSet {
         let row = &self.rows[slot * n..(slot + 1) * n];
         let rg = self.ranges[slot];
         let mut s = 0.0;
-        for (a, b) in [(rg[0], rg[1]), (rg[2], rg[3])] {
-            for c in a as usize..b as usize {
-                s += row[c] * v[c];
-            }
+        for (a, b) in [
+            (rg[0] as usize, rg[1] as usize),
+            (rg[2] as usize, rg[3] as usize),
+        ] {
+            s += dot(&row[a..b], &v[a..b]);
         }
         s
     }
@@ -255,15 +273,16 @@ impl ActiveSet {
         let n = self.n;
         let row = &self.rows[slot * n..(slot + 1) * n];
         let rg = self.ranges[slot];
-        for col in 0..n {
+        let spans = [
+            (rg[0] as usize, rg[1] as usize),
+            (rg[2] as usize, rg[3] as usize),
+        ];
+        for (col, d) in self.d.iter_mut().enumerate() {
             let jc = &self.j[col * n..(col + 1) * n];
-            let mut s = 0.0;
-            for (a, b) in [(rg[0], rg[1]), (rg[2], rg[3])] {
-                for i in a as usize..b as usize {
-                    s += jc[i] * row[i];
-                }
-            }
-            self.d[col] = -s;
+            *d = -spans
+                .iter()
+                .map(|&(a, b)| dot(&jc[a..b], &row[a..b]))
+                .sum::<f64>();
         }
     }
 
@@ -349,8 +368,8 @@ impl ActiveSet {
                     zc += dc * dc;
                     if dc != 0.0 {
                         let jc = &self.j[col * n..(col + 1) * n];
-                        for i in 0..n {
-                            self.z[i] += jc[i] * dc;
+                        for (z, j) in self.z.iter_mut().zip(jc) {
+                            *z += j * dc;
                         }
                     }
                 }

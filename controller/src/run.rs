@@ -5,9 +5,10 @@
 //! stops arriving or reports stale joints makes the loop hold its last command and report, rather
 //! than act on old data; the hal's watchdog takes over if the controller itself goes silent.
 //!
-//! With `kind = "mpc"` a second thread solves the MPC (clarabel allocates in `solve()`, so it
-//! never runs on the tick thread). The tick thread hands it the current problem every
-//! `rate_hz / mpc.rate_hz` ticks and reads back the newest plan through two triple buffers
+//! With `kind = "mpc"` a second thread solves the MPC (a solve takes tens of microseconds to
+//! milliseconds, and clarabel, when chosen, allocates in `solve()`, so it never runs on the tick
+//! thread). The tick thread hands it the current problem every `rate_hz / mpc.rate_hz` ticks
+//! and reads back the newest plan through two triple buffers
 //! (`triple_buffer`: wait-free, no allocation after creation, no lock). In real time the tick never
 //! waits for the solver: it tracks the newest plan that is not older than `mpc.max_plan_age_s`
 //! and falls back to the LQR otherwise (counted). In lockstep the loop, outside the tick, waits
@@ -134,7 +135,8 @@ pub fn mpc_link(
 }
 
 impl MpcWorker {
-    /// Solves the newest request if it is new; returns whether it solved. Allocates (clarabel).
+    /// Solves the newest request if it is new; returns whether it solved. Allocates with
+    /// `solver = "clarabel"` (not with the default active-set solver).
     pub fn poll(&mut self) -> bool {
         let req = *self.requests.read();
         if req.seq == self.last_seq {

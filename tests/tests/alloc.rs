@@ -118,9 +118,9 @@ fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
     ten_thousand_ticks(false);
 }
 
-/// With `kind = "mpc"` the MPC thread solves (and allocates: clarabel) beside the tick thread,
-/// which reads its plans; a scripted foot lift walks the tick through the weight shift, the
-/// swing and the touchdown. The tick thread still allocates nothing.
+/// With `kind = "mpc"` the MPC thread solves (allocating only with `solver = "clarabel"`)
+/// beside the tick thread, which reads its plans; a scripted foot lift walks the tick through
+/// the weight shift, the swing and the touchdown. The tick thread still allocates nothing.
 #[test]
 fn controller_tick_with_the_mpc_thread_and_a_foot_lift_allocates_nothing() {
     ten_thousand_ticks(true);

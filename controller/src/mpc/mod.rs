@@ -9,8 +9,8 @@
 //! about a tenth of a second, and the closed loop swings through rest). The objective is
 //! `Σₖ ½·sₖ·[w_j·j_k² + w_v·(ċ_{k+1} − v_ref,k)² + w_c·(c_{k+1} − c_ref,k)² +
 //! w_z·(p_{k+1} − p_ref,k)²]` with `sₖ` the interval's length over `sample_s` (a quadrature of
-//! the integral cost); a known external force enters the ZMP output `p = c − (c̈ − f/m)/ω²`
-//! as a constant over the horizon. At every knot `k = 1..N` the ZMP stays inside that step's
+//! the integral cost); the external force expected at each knot enters the ZMP output
+//! `p = c − (c̈ − f/m)/ω²` there. At every knot `k = 1..N` the ZMP stays inside that step's
 //! support polygon shrunk by [`MpcParams::zmp_margin_m`] (one row per edge, the axes coupled)
 //! and the ground reaction inside the inner friction pyramid, `|m·c̈ − f| ≤ μ·m·g/√2` per
 //! axis.
@@ -27,6 +27,32 @@
 //! per solve, and a rebuild (allocating) when the pattern of edge counts over the horizon
 //! changes. The MPC runs on its own thread at [`MpcParams::rate_hz`] either way, and the tick
 //! thread only reads its latest [`MpcPlan`] (a `Copy` value) through [`MpcPlan::sample`].
+//!
+//! **Per-knot data (walking).** Everything the problem knows about the future is in
+//! [`MpcInput::steps`]: `steps[k]` (an [`MpcStep`]) applies at knot `k + 1`, at
+//! [`MpcParams::knot_time_s`]`(k + 1)` after [`MpcInput::time_s`] (0.01 s, 0.11 s, 0.21 s, … with
+//! the defaults); only the first [`MpcParams::horizon_steps`] entries are read. To plan through
+//! a footstep sequence, for each `k` find the contact state at that time and set
+//!
+//! - `edges`/`edge_count`: that support polygon, counter-clockwise, not yet shrunk by the
+//!   margin: [`halfplanes_of`] of the stance sole's corners in single support or of the hull of
+//!   both soles in double support (any convex polygon of 3 to [`MAX_EDGES`] edges; each knot
+//!   may have its own; `edge_count = 0` makes the plan invalid, so never leave a knot empty);
+//! - `zmp_ref_m`: where the ZMP should be (the stance foot's centre in single support, moving
+//!   between the feet in double support), plus `f/(m·ω²)` if a force is expected;
+//! - `com_ref_m`, `velocity_ref_m_s`: the CoM's reference there (for walking, e.g. the ZMP
+//!   reference smoothed, and the walking velocity);
+//! - `external_force_n`: the horizontal force expected there, N (zero if none).
+//!
+//! The measured state goes in `com_m`, `com_vel_m_s`, `com_acc_m_s2` and `external_force_n`.
+//! [`MpcInput::with_every_step`] builds the standing problem; the test
+//! `a_double_single_double_support_sequence_keeps_each_predicted_zmp_in_its_own_polygon` (in
+//! `tests.rs`) and [`ReferenceProblem::SupportChange`] build a double → single → double
+//! sequence step by step. The active-set solver rewrites a knot's rows only when its normals
+//! change and the clarabel solver is rebuilt only when the edge counts over the horizon
+//! change, so a walking sequence costs little more than standing. The plan's
+//! [`MpcPlan::sample`] gives the CoM position, velocity and acceleration at any time in the
+//! horizon.
 
 // Index loops mirror the QP's matrix formulas (rows k, columns j, several arrays at once).
 #![allow(clippy::needless_range_loop)]
@@ -270,7 +296,8 @@ pub fn halfplanes_of(vertices: &[[f64; 2]]) -> ([HalfPlane; MAX_EDGES], usize) {
     (out, n)
 }
 
-/// What the MPC must respect and aim for at one knot of the horizon.
+/// What the MPC must respect and aim for at one knot of the horizon; how to fill one per knot
+/// from a footstep sequence: the module documentation (*Per-knot data*).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct MpcStep {
     /// Support polygon, not yet shrunk by the margin; entries from `edge_count` on are unused.

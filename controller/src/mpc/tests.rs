@@ -615,7 +615,7 @@ fn clarabel_solve_allocates_at_most_one_block_once_warm() {
     assert_eq!(valid, inputs.len());
     // docs/mpc-solver.md: one small allocation per clarabel solve (its timers), none of Keel's.
     assert!(
-        allocs <= inputs.len(),
+        allocs <= inputs.len() as u64,
         "{allocs} allocations in {} solves",
         inputs.len()
     );

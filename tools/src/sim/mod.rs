@@ -103,7 +103,7 @@ pub struct SimArgs {
 pub enum ControllerChoice {
     /// LQR about the rest point.
     Lqr,
-    /// MPC on clarabel, tracked by the LQR.
+    /// ZMP MPC (`controller.mpc.solver` picks the QP solver), tracked by the LQR.
     Mpc,
 }
 

@@ -134,11 +134,23 @@ fn gait_changes_while_walking_keep_the_speed_and_the_balance() {
 
 #[test]
 fn keel_teleop_drives_a_running_simulation_and_keel_state_shows_it() {
-    // In real time, as a user would: `keel sim` in one terminal, `keel teleop` in another.
+    // As a user would: `keel sim` in one terminal, `keel teleop` in another. The simulation
+    // runs in lockstep (a real-time one on a shared test machine may miss deadlines), about
+    // 15 times faster than real time, so the command timeout is stretched to match the
+    // teleop's 10 Hz re-sends.
     let _lock = sim_lock();
     let instance = unique_instance("teleop");
     let sim = keel()
-        .args(["sim", "--bus", "shm", "--duration", "10", "--json"])
+        .args([
+            "sim",
+            "--lockstep",
+            "--bus",
+            "shm",
+            "--duration",
+            "150",
+            "--json",
+        ])
+        .args(["--set", "controller.walking.command_timeout_s=5"])
         .args(["--instance", &instance])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -183,8 +195,12 @@ fn keel_teleop_drives_a_running_simulation_and_keel_state_shows_it() {
         panic!("{e}: {}", String::from_utf8_lossy(&out.stderr));
     });
     assert_eq!(report["fell"], false, "{report}");
-    // 3 s at up to 0.3 m/s (a real-time run on a shared machine starts when it can).
+    // 2 s of wall time is many seconds of simulated walking; then the stop.
     let x = report["final_com_m"][0].as_f64().unwrap();
-    assert!(x > 0.3, "walked {x} m: {report}");
-    assert!(report["steps_taken"].as_f64().unwrap() >= 2.0, "{report}");
+    assert!(x > 1.0, "walked {x} m: {report}");
+    assert!(report["steps_taken"].as_f64().unwrap() >= 4.0, "{report}");
+    assert_eq!(
+        report["walking_at_end"], false,
+        "the stop was taken: {report}"
+    );
 }

@@ -367,6 +367,19 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
         svc::TELEMETRY_RING,
         svc::STREAM_CAPACITY,
     )?;
+    // Self-timing: wake-up and compute into fixed histograms, published on the timing ring.
+    let timing_ring = ShmRing::<ipc_types::timing::TimingSample>::open(
+        &opts.instance,
+        svc::TIMING_RING,
+        svc::TIMING_CAPACITY,
+    )?;
+    let mut timer = ipc_types::timing::LoopTimer::new(
+        ipc_types::timing::source::CONTROLLER,
+        [
+            ipc_types::timing::metric::WAKEUP,
+            ipc_types::timing::metric::COMPUTE,
+        ],
+    );
 
     let mut tick = Tick::new(robot, &params)?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -465,7 +478,11 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             stamp_ns: done,
         };
         telemetry.push(t);
+        timer.record(0, latency);
+        timer.record(1, done - wake);
+        timer.end_cycle(&timing_ring, false);
     }
+    timer.end_cycle(&timing_ring, true);
     tracing::info!("controller: termination requested, stopping");
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(h) = worker_thread {

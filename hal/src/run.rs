@@ -12,6 +12,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use ipc_types::ring::ShmRing;
 use ipc_types::services::{self as svc};
+use ipc_types::timing::{LoopTimer, TimingSample, metric, source};
 use ipc_types::{
     HalTelemetry, Header, JointCommandSample, JointStateSample, LockstepBatch, LockstepHold,
 };
@@ -80,6 +81,7 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             svc::STREAM_CAPACITY,
         )?,
     };
+    let mut timer = HalTimer::open(&opts.instance)?;
     let lockstep_timeout = (cfg.lockstep_timeout_ms * 1e6) as u64;
     let mut handoff = match opts.clock {
         Clock::Lockstep => Some(LockstepHandoff::open(&node, lockstep_timeout)?),
@@ -103,9 +105,10 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     ports.states.write(*hal.state());
     let _ = ports.state_event.notify();
     match handoff.as_mut() {
-        Some(h) => run_lockstep(&mut hal, &ports, h),
-        None => run_realtime(&mut hal, &ports, &cfg),
+        Some(h) => run_lockstep(&mut hal, &ports, &mut timer, h),
+        None => run_realtime(&mut hal, &ports, &mut timer, &cfg),
     }
+    timer.timer.end_cycle(&timer.ring, true);
     tracing::info!("hal: termination requested: damping, leaving motor mode");
     match handoff.as_mut() {
         Some(h) => {
@@ -131,29 +134,79 @@ struct Ports {
 }
 
 impl Ports {
-    fn publish(&self, hal: &Hal<AnyBus>, timing: CycleTiming) {
+    fn publish(&self, hal: &Hal<AnyBus>, timing: &CycleTiming, timer: &mut HalTimer) {
         let state = hal.state();
         self.states.write(*state);
         let _ = self.state_event.notify();
+        let published = ipc_types::monotonic_ns();
+        timer
+            .timer
+            .record(HalTimer::CYCLE, published - timing.start_ns);
+        timer.last_state = (state.header.seq, state.header.stamp_ns);
         self.telemetry.push(&HalTelemetry {
             header: state.header,
             cycle: state.counters.cycles,
             command_handoff_ns: timing.command_handoff_ns,
-            send_ns: timing.send_ns,
-            reply_wait_ns: timing.reply_wait_ns,
-            finish_ns: ipc_types::monotonic_ns().saturating_sub(timing.finish_start_ns),
+            send_ns: timing.sent_ns - timing.start_ns,
+            reply_wait_ns: timing.replied_ns - timing.sent_ns,
+            finish_ns: published.saturating_sub(timing.replied_ns),
             counters: state.counters,
+            cycle_start_ns: timing.start_ns,
+            frames_sent_ns: timing.sent_ns,
+            replies_in_ns: timing.replied_ns,
+            command_stamp_ns: timing.command_stamp_ns,
+            command_state_seq: timing.command_state_seq,
+            wake_lateness_ns: timing.wake_lateness_ns,
+            turnaround_ns: timing.turnaround_ns,
         });
+        timer.timer.end_cycle(&timer.ring, false);
     }
 }
 
-/// Wall-clock marks of one cycle, for [`HalTelemetry`].
+/// Wall-clock marks of one cycle, for [`HalTelemetry`] and the hal's histograms.
 #[derive(Debug, Clone, Copy, Default)]
 struct CycleTiming {
     command_handoff_ns: u64,
-    send_ns: u64,
-    reply_wait_ns: u64,
-    finish_start_ns: u64,
+    start_ns: u64,
+    sent_ns: u64,
+    replied_ns: u64,
+    command_stamp_ns: u64,
+    command_state_seq: u64,
+    wake_lateness_ns: u64,
+    turnaround_ns: u64,
+}
+
+/// The hal's self-timing (docs/tools.md): fixed histograms of wake-up lateness, reply round
+/// trip, state-to-command turnaround and cycle time, recorded every cycle and published on the
+/// timing ring. Nothing here allocates after [`HalTimer::open`].
+struct HalTimer {
+    timer: LoopTimer<4>,
+    ring: ShmRing<TimingSample>,
+    /// Sequence and stamp of the last published joint state.
+    last_state: (u64, u64),
+}
+
+impl HalTimer {
+    const WAKEUP: usize = 0;
+    const REPLY_RTT: usize = 1;
+    const TURNAROUND: usize = 2;
+    const CYCLE: usize = 3;
+
+    fn open(instance: &str) -> Result<Self, ipc_types::ring::RingError> {
+        Ok(Self {
+            timer: LoopTimer::new(
+                source::HAL,
+                [
+                    metric::WAKEUP,
+                    metric::REPLY_RTT,
+                    metric::TURNAROUND,
+                    metric::CYCLE,
+                ],
+            ),
+            ring: ShmRing::open(instance, svc::TIMING_RING, svc::TIMING_CAPACITY)?,
+            last_state: (0, 0),
+        })
+    }
 }
 
 /// Reads the command board: the sample when its sequence number is new since the last call.
@@ -180,11 +233,14 @@ impl<'a> NewCommands<'a> {
     }
 }
 
-/// One cycle on `fresh`, its replies got by `wait`, published with its timing.
+/// One cycle on `fresh`, its replies got by `wait`, published with its timing. `trigger_ns`
+/// is when the cycle should have started: the command's stamp, or the period's deadline.
 fn cycle(
     hal: &mut Hal<AnyBus>,
     ports: &Ports,
+    timer: &mut HalTimer,
     fresh: Option<&JointCommandSample>,
+    trigger_ns: u64,
     reply_deadline_ns: u64,
     wait: &mut impl ReplyWait<AnyBus>,
 ) {
@@ -201,19 +257,36 @@ fn cycle(
     );
     let replied = ipc_types::monotonic_ns();
     hal.finish_cycle();
+    let wake_lateness_ns = start.saturating_sub(trigger_ns);
+    let turnaround_ns = match fresh {
+        Some(c) if c.state_seq != 0 && c.state_seq == timer.last_state.0 => {
+            start.saturating_sub(timer.last_state.1)
+        }
+        _ => 0,
+    };
+    timer.timer.record(HalTimer::WAKEUP, wake_lateness_ns);
+    timer.timer.record(HalTimer::REPLY_RTT, replied - sent_at);
+    if turnaround_ns > 0 {
+        timer.timer.record(HalTimer::TURNAROUND, turnaround_ns);
+    }
     ports.publish(
         hal,
-        CycleTiming {
+        &CycleTiming {
             command_handoff_ns: fresh.map_or(0, |c| start.saturating_sub(c.header.stamp_ns)),
-            send_ns: sent_at - start,
-            reply_wait_ns: replied - sent_at,
-            finish_start_ns: replied,
+            start_ns: start,
+            sent_ns: sent_at,
+            replied_ns: replied,
+            command_stamp_ns: fresh.map_or(0, |c| c.header.stamp_ns),
+            command_state_seq: fresh.map_or(0, |c| c.state_seq),
+            wake_lateness_ns,
+            turnaround_ns,
         },
+        timer,
     );
 }
 
 /// Real time: one cycle per command, or per period (plus a quarter of grace) without one.
-fn run_realtime(hal: &mut Hal<AnyBus>, ports: &Ports, cfg: &HalConfig) {
+fn run_realtime(hal: &mut Hal<AnyBus>, ports: &Ports, timer: &mut HalTimer, cfg: &HalConfig) {
     let period = cfg.period_ns();
     let mut commands = NewCommands::new(&ports.commands);
     let mut last_cycle = ipc_types::monotonic_ns();
@@ -235,10 +308,13 @@ fn run_realtime(hal: &mut Hal<AnyBus>, ports: &Ports, cfg: &HalConfig) {
         missing = fresh.is_none();
         let start = ipc_types::monotonic_ns();
         let reply_deadline = start + (period as f64 * cfg.reply_deadline_fraction) as u64;
+        let trigger = fresh.as_ref().map_or(wait_deadline, |c| c.header.stamp_ns);
         cycle(
             hal,
             ports,
+            timer,
             fresh.as_ref(),
+            trigger,
             reply_deadline,
             &mut UntilDeadline,
         );
@@ -251,7 +327,12 @@ fn run_realtime(hal: &mut Hal<AnyBus>, ports: &Ports, cfg: &HalConfig) {
 /// so the simulation starts at the same simulated instant however slowly the controller comes
 /// up (the plant's time stands still meanwhile); after it, `guard_ns` only ends a wait on a
 /// controller that stopped answering, and such a wait is counted (`lockstep_stalls`).
-fn run_lockstep(hal: &mut Hal<AnyBus>, ports: &Ports, handoff: &mut LockstepHandoff) {
+fn run_lockstep(
+    hal: &mut Hal<AnyBus>,
+    ports: &Ports,
+    timer: &mut HalTimer,
+    handoff: &mut LockstepHandoff,
+) {
     let mut commands = NewCommands::new(&ports.commands);
     let mut commanded = false;
     let mut waiting_since = ipc_types::monotonic_ns();
@@ -281,7 +362,10 @@ fn run_lockstep(hal: &mut Hal<AnyBus>, ports: &Ports, handoff: &mut LockstepHand
         }
         commanded |= fresh.is_some();
         handoff.hold_while_asked(hal);
-        cycle(hal, ports, fresh.as_ref(), 0, handoff);
+        let trigger = fresh
+            .as_ref()
+            .map_or_else(ipc_types::monotonic_ns, |c| c.header.stamp_ns);
+        cycle(hal, ports, timer, fresh.as_ref(), trigger, 0, handoff);
     }
 }
 

@@ -19,6 +19,7 @@
 
 pub mod ring;
 pub mod services;
+pub mod timing;
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -368,6 +369,25 @@ pub struct HalTelemetry {
     pub finish_ns: u64,
     /// Counters at the end of the cycle.
     pub counters: HalCounters,
+    /// `CLOCK_MONOTONIC` start of the cycle, ns.
+    pub cycle_start_ns: u64,
+    /// `CLOCK_MONOTONIC` time the cycle's last command frame was sent (flushed), ns.
+    pub frames_sent_ns: u64,
+    /// `CLOCK_MONOTONIC` time the replies were in (or the plant answered, lockstep), ns.
+    pub replies_in_ns: u64,
+    /// Stamp of the command this cycle sent (`header.stamp_ns` of the command sample: when the
+    /// controller published it), ns; 0 without a fresh command.
+    pub command_stamp_ns: u64,
+    /// The joint-state sequence the command this cycle sent was computed from (its
+    /// `state_seq`); 0 without a fresh command. With `header.seq` of the cycle that published
+    /// that state, it chains reply → state → command → frames (`keel latency --attach`).
+    pub command_state_seq: u64,
+    /// Wake-up lateness of the cycle: its start minus the command's stamp, or minus the
+    /// period's deadline when no command came, ns (see [`timing::metric::WAKEUP`]).
+    pub wake_lateness_ns: u64,
+    /// Joint state published to the command computed from it taken up here, ns (0 without a
+    /// fresh command).
+    pub turnaround_ns: u64,
 }
 
 /// One lockstep hand-off between the hal and the plant (simulation only, `--lockstep`).
@@ -491,7 +511,17 @@ mod tests {
             16 + 8 + 8 + 80 + 32 * MAX_JOINTS
         );
         assert_eq!(size_of::<LockstepBatch>(), 16 + 8 + 8 + 8);
-        assert_eq!(size_of::<HalTelemetry>(), 16 + 5 * 8 + 80);
+        assert_eq!(size_of::<HalTelemetry>(), 16 + 5 * 8 + 80 + 7 * 8);
+        assert_eq!(
+            size_of::<timing::TimingHistogram>(),
+            4 * 8 + 4 * timing::TIMING_BINS
+        );
+        assert_eq!(
+            size_of::<timing::TimingSample>(),
+            16 + 4 + 4 + 8 + 32 + 4 * 144
+        );
+        assert!(size_of::<timing::TimingSample>() <= ring::MAX_SAMPLE_BYTES);
+        assert!(size_of::<HalTelemetry>() <= ring::MAX_SAMPLE_BYTES);
         assert_eq!(size_of::<LockstepHold>(), 16 + 8);
         assert_eq!(align_of::<JointStateSample>(), 8);
         assert_eq!(

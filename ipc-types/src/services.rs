@@ -62,6 +62,11 @@ pub const TELEMETRY_RING: &str = "telemetry";
 pub const HAL_TELEMETRY_RING: &str = "hal_telemetry";
 /// Plant truth stream (ring) name.
 pub const TRUTH_RING: &str = "truth";
+/// Self-timing histograms of the hal and the controller (ring of
+/// [`crate::timing::TimingSample`]), both writing to it.
+pub const TIMING_RING: &str = "timing";
+/// Capacity of the timing ring: each daemon publishes a few samples every 100 cycles.
+pub const TIMING_CAPACITY: usize = 1024;
 
 /// Error of [`iceoryx_config`].
 #[derive(Debug, thiserror::Error)]

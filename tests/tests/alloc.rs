@@ -184,11 +184,35 @@ fn ten_thousand_ticks(mpc: bool) {
     let tel_pub =
         ShmRing::<ControllerTelemetry>::open(&instance, svc::TELEMETRY_RING, svc::STREAM_CAPACITY)
             .unwrap();
+    // The daemons' self-timing: fixed histograms recorded every tick, published every 100.
+    let timing_ring = ShmRing::<ipc_types::timing::TimingSample>::open(
+        &instance,
+        svc::TIMING_RING,
+        svc::TIMING_CAPACITY,
+    )
+    .unwrap();
+    let mut timing_reader = ShmRing::<ipc_types::timing::TimingSample>::open(
+        &instance,
+        svc::TIMING_RING,
+        svc::TIMING_CAPACITY,
+    )
+    .unwrap()
+    .into_reader();
+    let mut timer = ipc_types::timing::LoopTimer::new(
+        ipc_types::timing::source::HAL,
+        [
+            ipc_types::timing::metric::WAKEUP,
+            ipc_types::timing::metric::REPLY_RTT,
+            ipc_types::timing::metric::TURNAROUND,
+            ipc_types::timing::metric::CYCLE,
+        ],
+    );
     let mut seq = 0u64;
 
     // The same calls the hal's and the controller's process loops make per tick.
     let mut one_tick = |seq: &mut u64| {
         // hal: newest command, one cycle, publish the state.
+        let t0 = ipc_types::monotonic_ns();
         svc::wait_until(&cmd_listen, ipc_types::monotonic_ns());
         let cmd = cmd_sub.read();
         let state = *hal.cycle(
@@ -197,6 +221,11 @@ fn ten_thousand_ticks(mpc: bool) {
         );
         state_pub.write(state);
         let _ = state_notify.notify();
+        let t1 = ipc_types::monotonic_ns();
+        for m in 0..4 {
+            timer.record(m, t1 - t0 + m as u64);
+        }
+        timer.end_cycle(&timing_ring, false);
         // controller: newest state, one tick, publish command and telemetry.
         let s = state_sub.read();
         let publish = tick.step(Some(&s));
@@ -232,6 +261,13 @@ fn ten_thousand_ticks(mpc: bool) {
     if let Some(w) = worker {
         w.join().unwrap();
     }
+    // The histograms were published: 10 200 cycles, four metrics every 100.
+    let mut timing_samples = 0;
+    while let ipc_types::ring::Pop::Sample(t) = timing_reader.pop() {
+        timing_samples += 1;
+        assert_eq!(t.histogram.count, t.cycles, "{t:?}");
+    }
+    assert_eq!(timing_samples, 4 * 102);
     ipc_types::ring::remove_rings(&instance);
     let last = last.unwrap();
     // The loop really ran: every joint answered, commands flowed, and the controller balanced.

@@ -1,10 +1,21 @@
 //! `keel`: the Keel command line. `keel sim` launches a simulated robot; `keel push-sweep` finds
-//! the largest survivable push per direction.
+//! the largest survivable push per direction; `keel jitter`, `keel latency`, `keel stat`,
+//! `keel record`, `keel foxglove` and `keel plot` measure and show what the loop does
+//! (docs/tools.md).
 
+mod attach;
 mod candump;
+mod channels;
+mod foxglove;
 mod geometry;
+mod jitter;
+mod latency;
+mod plot;
+mod rawcan;
+mod record;
 mod report;
 mod sim;
+mod stat;
 mod sweep;
 
 use clap::{Parser, Subcommand};
@@ -26,6 +37,23 @@ enum Cmd {
     /// Find the largest push the standing robot survives in each direction, beside the LIPM's
     /// analytic ankle and one-step limits.
     PushSweep(sweep::SweepArgs),
+    /// Measure wake-up jitter with the daemons' own real-time set-up and sleep (the cyclictest
+    /// of Keel), optionally beside cyclictest.
+    Jitter(jitter::JitterArgs),
+    /// Round trips through Keel's transports beside raw references, or end to end on a running
+    /// system.
+    Latency(latency::LatencyArgs),
+    /// The echo side of `keel latency` (started by it).
+    #[command(hide = true)]
+    LatencyEcho(latency::EchoArgs),
+    /// A live view of a running robot or simulation.
+    Stat(stat::StatArgs),
+    /// Record a running robot or simulation into an MCAP file.
+    Record(record::RecordArgs),
+    /// Serve a running robot or simulation over the Foxglove WebSocket protocol.
+    Foxglove(foxglove::FoxgloveArgs),
+    /// PNG plots of an MCAP recording.
+    Plot(plot::PlotArgs),
 }
 
 fn main() {
@@ -34,6 +62,13 @@ fn main() {
         Cmd::Sim(a) => sim::run(a).map(|_| ()),
         Cmd::CandumpCheck(a) => candump::run(a),
         Cmd::PushSweep(a) => sweep::run(a).map(|_| ()),
+        Cmd::Jitter(a) => jitter::run(a),
+        Cmd::Latency(a) => latency::run(a),
+        Cmd::LatencyEcho(a) => latency::echo(a),
+        Cmd::Stat(a) => stat::run(a),
+        Cmd::Record(a) => record::run(a),
+        Cmd::Foxglove(a) => foxglove::run(a),
+        Cmd::Plot(a) => plot::run(a),
     };
     if let Err(e) = result {
         eprintln!("keel: {e:#}");

@@ -222,6 +222,7 @@ impl Bisection<'_> {
             trace: None,
             at: Vec::new(),
             cpu: None,
+            record: None,
             quiet: true,
         };
         // A run that errors (e.g. a lockstep stall hitting the timeout) did not show the

@@ -93,6 +93,10 @@ pub struct SimArgs {
     /// wake-up across cores); real-time runs are not pinned unless asked.
     #[arg(long)]
     pub cpu: Option<usize>,
+    /// Record telemetry, joint states and commands, CAN frames and the plant's truth into this
+    /// MCAP file (from a thread of `keel sim`, reading the published rings and boards).
+    #[arg(long, value_name = "F.mcap")]
+    pub record: Option<PathBuf>,
     /// Print nothing (for tools that call this as a library).
     #[arg(skip)]
     pub quiet: bool,
@@ -237,6 +241,10 @@ impl Setup {
     fn announce(&self) {
         let c = &self.controller;
         eprintln!("{}", self.bus_line);
+        eprintln!(
+            "instance: {} (watch it with `keel stat --instance {}`)",
+            self.instance, self.instance
+        );
         eprintln!(
             "controller: {}, stepping {}, observer {}, sliding mode {}",
             c.kind.name(),
@@ -402,6 +410,14 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
             .with_context(|| format!("creating {}", p.display()))?;
     }
     let mut events = events::Events::new(&setup.instance, setup.events.clone(), args.lockstep)?;
+    let recording = match &args.record {
+        Some(p) => Some(crate::record::start_for_sim(
+            &setup.instance,
+            p,
+            &std::fs::read_to_string(setup.run_dir.join("robot.toml"))?,
+        )?),
+        None => None,
+    };
     let started = Instant::now();
     let mut daemons = start_daemons(&setup, cpu, &mut monitor)?;
     let end = watch(
@@ -419,6 +435,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     monitor.drain()?;
     monitor.finish()?;
     let wall_s = started.elapsed().as_secs_f64();
+    let recorded = recording.map(|r| r.finish()).transpose();
     ipc_types::ring::remove_rings(&setup.instance);
     if !args.json && !args.quiet {
         eprintln!();
@@ -426,12 +443,16 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     if let End::Failed(f) = end {
         bail!("{f}\n(logs in {})", setup.run_dir.display());
     }
-    let rep = SimReport::new(&setup, args, &monitor, wall_s, cpu)?;
+    let mut rep = SimReport::new(&setup, args, &monitor, wall_s, cpu)?;
+    rep.recording = recorded?;
     if args.quiet {
     } else if args.json {
         println!("{}", serde_json::to_string(&rep)?);
     } else {
         summary::print(&rep);
+        if let Some(r) = &rep.recording {
+            crate::record::print_summary(r, false)?;
+        }
     }
     Ok(rep)
 }

@@ -95,6 +95,10 @@ pub struct SimReport {
     pub lockstep_breakdown_us: Option<LockstepBreakdown>,
     /// The CPU the daemons were pinned to.
     pub cpu: Option<usize>,
+    /// The shared-memory instance the run used (what `keel stat --instance` attaches to).
+    pub instance: String,
+    /// With `--record`: what the MCAP file holds.
+    pub recording: Option<crate::record::RecordSummary>,
 }
 
 impl SimReport {
@@ -163,6 +167,8 @@ impl SimReport {
             lockstep_lost_frames: truth.lockstep_lost_frames,
             lockstep_breakdown_us: args.lockstep.then(|| m.breakdown(wall_s)),
             cpu,
+            instance: setup.instance.clone(),
+            recording: None,
         })
     }
 }

@@ -1,0 +1,252 @@
+//! Attaching to a running Keel instance (a robot, or a `keel sim` in another terminal) from
+//! another process, as `keel stat`, `keel record`, `keel foxglove` and `keel latency --attach`
+//! do: finding the instance, and reading what its daemons publish (the telemetry, hal-telemetry,
+//! truth and timing rings, the emulated CAN buses' rings, the joint-state and joint-command
+//! boards). Readers only read: nothing here slows a tick (a ring reader keeps its own position;
+//! a blackboard reader copies the newest value), and nothing here is on a tick path.
+
+use anyhow::{Context, bail};
+use ipc_types::ring::{Pop, RingReader, ShmRing, ring_path};
+use ipc_types::services as svc;
+use ipc_types::timing::TimingSample;
+use ipc_types::{
+    ControllerTelemetry, HalTelemetry, JointCommandSample, JointStateSample, PlantTruth,
+};
+use keel_hal::bus::shm::{RX_BUFFER_FRAMES, ShmFrame};
+use std::time::{Duration, Instant};
+
+/// Instances with a hal-telemetry ring in `/dev/shm` (running, or left behind by a process that
+/// was killed), sorted.
+pub fn instances_on_disk() -> Vec<String> {
+    let mut out: Vec<String> = std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            name.strip_prefix("keel_")?
+                .strip_suffix("_ring_hal_telemetry")
+                .map(str::to_string)
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// Whether `instance`'s hal publishes: a hal-telemetry sample arrives within `within`.
+pub fn is_live(instance: &str, within: Duration) -> bool {
+    if !ring_exists(instance, svc::HAL_TELEMETRY_RING) {
+        return false;
+    }
+    let Ok(ring) =
+        ShmRing::<HalTelemetry>::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY)
+    else {
+        return false;
+    };
+    let mut r = ring.into_reader();
+    let t0 = Instant::now();
+    while t0.elapsed() < within {
+        if matches!(r.pop(), Pop::Sample(_)) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    false
+}
+
+/// Whether ring `name` of `instance` exists (opening a ring creates it, so look first).
+pub fn ring_exists(instance: &str, name: &str) -> bool {
+    std::path::Path::new(&ring_path(instance, name)).exists()
+}
+
+/// The instance to attach to: `requested` when given; else `default` when it runs; else the one
+/// instance that runs. Errors list what was found.
+pub fn resolve_instance(requested: Option<&str>) -> anyhow::Result<String> {
+    if let Some(i) = requested {
+        svc::iceoryx_config(i)?;
+        return Ok(i.to_string());
+    }
+    let live: Vec<String> = instances_on_disk()
+        .into_iter()
+        .filter(|i| is_live(i, Duration::from_millis(300)))
+        .collect();
+    if live.iter().any(|i| i == svc::DEFAULT_INSTANCE) {
+        return Ok(svc::DEFAULT_INSTANCE.to_string());
+    }
+    match live.as_slice() {
+        [one] => Ok(one.clone()),
+        [] => bail!(
+            "no running Keel instance found (no hal publishing under /dev/shm/keel_*); start one \
+             (`keel sim` prints its instance name) or pass --instance"
+        ),
+        many => bail!(
+            "several Keel instances are running ({}): pick one with --instance",
+            many.join(", ")
+        ),
+    }
+}
+
+/// Waits until `instance`'s hal publishes, up to `timeout`.
+pub fn wait_live(instance: &str, timeout: Duration) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    while !is_live(instance, Duration::from_millis(200)) {
+        if t0.elapsed() > timeout {
+            bail!(
+                "instance `{instance}` is not running (its hal published nothing for {:.0} s); running: [{}]",
+                timeout.as_secs_f64(),
+                instances_on_disk().join(", ")
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(())
+}
+
+/// The emulated CAN buses of `instance` (their rings' names without `can_`), sorted.
+pub fn shm_buses(instance: &str) -> Vec<String> {
+    let prefix = format!("keel_{instance}_ring_can_");
+    let mut out: Vec<String> = std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .strip_prefix(&prefix)
+                .map(str::to_string)
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// What a reader takes from a ring, and what it lost by falling a whole ring behind.
+pub struct Stream<T: Copy> {
+    reader: RingReader<T>,
+    /// Samples lost so far.
+    pub lost: u64,
+    /// Samples taken so far.
+    pub taken: u64,
+}
+
+impl<T: Copy> Stream<T> {
+    /// A reader of ring `name` (created when absent: open only rings that exist or will).
+    pub fn open(instance: &str, name: &str, capacity: usize) -> anyhow::Result<Self> {
+        Ok(Self {
+            reader: ShmRing::<T>::open(instance, name, capacity)?.into_reader(),
+            lost: 0,
+            taken: 0,
+        })
+    }
+
+    /// Takes every waiting sample.
+    pub fn drain(&mut self, mut take: impl FnMut(T)) {
+        loop {
+            match self.reader.pop() {
+                Pop::Sample(s) => {
+                    self.taken += 1;
+                    take(s)
+                }
+                Pop::Lost(n) => self.lost += n,
+                Pop::Empty => return,
+            }
+        }
+    }
+}
+
+/// Every stream a running instance publishes, opened from another process.
+pub struct Attached {
+    /// Controller telemetry, per tick.
+    pub telemetry: Stream<ControllerTelemetry>,
+    /// Hal telemetry, per cycle.
+    pub hal: Stream<HalTelemetry>,
+    /// Plant truth (simulation only; `None` on a robot).
+    pub truth: Option<Stream<PlantTruth>>,
+    /// The daemons' timing histograms.
+    pub timing: Stream<TimingSample>,
+    /// The emulated CAN buses: name and frames.
+    pub can: Vec<(String, Stream<ShmFrame>)>,
+    /// The joint-state board (hal → controller).
+    pub states: svc::BoardReader<JointStateSample>,
+    /// The joint-command board (controller → hal).
+    pub commands: svc::BoardReader<JointCommandSample>,
+    _node: iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,
+}
+
+impl Attached {
+    /// Opens every stream of `instance`. With `expect_truth` the truth ring is opened even
+    /// before it exists (a `keel sim` that attaches before starting the plant); otherwise only
+    /// when it exists. `buses` names the emulated buses to read (their rings may not exist
+    /// yet); `None` takes those found on disk.
+    pub fn open(
+        instance: &str,
+        expect_truth: bool,
+        buses: Option<Vec<String>>,
+    ) -> anyhow::Result<Self> {
+        let truth = (expect_truth || ring_exists(instance, svc::TRUTH_RING))
+            .then(|| Stream::open(instance, svc::TRUTH_RING, svc::STREAM_CAPACITY))
+            .transpose()?;
+        let buses = buses.unwrap_or_else(|| shm_buses(instance));
+        let mut can = Vec::new();
+        for b in buses {
+            can.push((
+                b.clone(),
+                Stream::open(instance, &svc::can_bus_frames(&b), RX_BUFFER_FRAMES)?,
+            ));
+        }
+        let node = svc::node(instance)?;
+        Ok(Self {
+            telemetry: Stream::open(instance, svc::TELEMETRY_RING, svc::STREAM_CAPACITY)?,
+            hal: Stream::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY)?,
+            truth,
+            timing: Stream::open(instance, svc::TIMING_RING, svc::TIMING_CAPACITY)?,
+            can,
+            states: svc::BoardReader::open(&node, svc::JOINT_STATE)
+                .context("opening the joint-state board")?,
+            commands: svc::BoardReader::open(&node, svc::JOINT_COMMAND)
+                .context("opening the joint-command board")?,
+            _node: node,
+        })
+    }
+}
+
+/// Parses a duration: `10` or `10s` (seconds), `500ms`, `2m`, `1h`, as cyclictest's `-D` takes.
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let s = s.trim();
+    let (num, mult) = if let Some(n) = s.strip_suffix("ms") {
+        (n, 1e-3)
+    } else if let Some(n) = s.strip_suffix('s') {
+        (n, 1.0)
+    } else if let Some(n) = s.strip_suffix('m') {
+        (n, 60.0)
+    } else if let Some(n) = s.strip_suffix('h') {
+        (n, 3600.0)
+    } else if let Some(n) = s.strip_suffix('d') {
+        (n, 86400.0)
+    } else {
+        (s, 1.0)
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration (e.g. 10, 10s, 500ms, 2m)"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("duration `{s}` must be positive"));
+    }
+    Ok(Duration::from_secs_f64(v * mult))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_parse_as_cyclictest_takes_them() {
+        assert_eq!(parse_duration("10").unwrap(), Duration::from_secs(10));
+        assert_eq!(parse_duration("10s").unwrap(), Duration::from_secs(10));
+        assert_eq!(parse_duration("2m").unwrap(), Duration::from_secs(120));
+        assert_eq!(parse_duration("250ms").unwrap(), Duration::from_millis(250));
+        assert!(parse_duration("x").is_err());
+        assert!(parse_duration("-1").is_err());
+    }
+}

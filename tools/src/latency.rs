@@ -787,7 +787,7 @@ fn print(a: &LatencyArgs, r: &LatencyReport) -> anyhow::Result<()> {
     }
     let line = |name: &str, m: &Measured| {
         println!(
-            "    {:<58} p50 {:>7.1}  p99 {:>7.1}  max {:>8.1} µs  ({} samples{})",
+            "    {:<62} p50 {:>7.1}  p99 {:>7.1}  max {:>8.1} µs  ({} samples{})",
             name,
             m.p50_us,
             m.p99_us,

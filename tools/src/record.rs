@@ -29,6 +29,10 @@ pub struct RecordArgs {
     /// Robot config (joint names, SocketCAN interfaces); the reference robot when absent.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Leave out the CAN frames (most of a recording's size: about 24 000 frames/s for the
+    /// reference robot).
+    #[arg(long)]
+    pub no_can: bool,
     /// Print one JSON object at the end.
     #[arg(long)]
     pub json: bool,
@@ -62,6 +66,8 @@ pub struct RecordPlan {
     pub expect_truth: bool,
     /// Emulated buses to read; `None`: those found on disk.
     pub shm_buses: Option<Vec<String>>,
+    /// Record SocketCAN interfaces too.
+    pub socketcan: bool,
 }
 
 impl Recording {
@@ -117,7 +123,12 @@ fn record_thread(
         let att = Attached::open(&plan.instance, plan.expect_truth, plan.shm_buses.clone())?;
         let mut sink = McapSink::create(&plan.path)?;
         sink.attach("robot.toml", "application/toml", plan.robot_text.as_bytes())?;
-        let (sampler, buses) = Sampler::new(att, &channels::socketcan_buses(&robot))?;
+        let socketcan = if plan.socketcan {
+            channels::socketcan_buses(&robot)
+        } else {
+            Vec::new()
+        };
+        let (sampler, buses) = Sampler::new(att, &socketcan)?;
         Ok((
             sampler,
             Writer::new(sink, channels::joint_names(&robot), buses),
@@ -205,7 +216,8 @@ pub fn run(a: &RecordArgs) -> anyhow::Result<()> {
         path: a.out.clone(),
         robot_text,
         expect_truth: false,
-        shm_buses: None,
+        shm_buses: a.no_can.then(Vec::new),
+        socketcan: !a.no_can,
     })?;
     if !a.json {
         eprintln!(
@@ -278,6 +290,7 @@ pub fn sim_plan(instance: &str, path: &Path, robot_text: &str, shm: Vec<String>)
         robot_text: robot_text.to_string(),
         expect_truth: true,
         shm_buses: Some(shm),
+        socketcan: true,
     }
 }
 

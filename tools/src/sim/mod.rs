@@ -431,6 +431,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     // The last samples of the final period, then the daemons stop, then what they wrote last.
     std::thread::sleep(Duration::from_millis(5));
     monitor.drain()?;
+    monitor.end_of_run();
     daemons.stop();
     monitor.drain()?;
     monitor.finish()?;

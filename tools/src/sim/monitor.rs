@@ -182,6 +182,9 @@ pub struct Monitor {
     sums: Sums,
     trace: Option<csv::Writer<std::fs::File>>,
     end: RunEnd,
+    /// The run is over: later hal samples no longer move the counters (see
+    /// [`Monitor::end_of_run`]).
+    counters_frozen: bool,
 }
 
 /// Where the run ends, so that ticks on a plant whose time has stopped do not count.
@@ -241,6 +244,7 @@ impl Monitor {
             sums: Sums::default(),
             trace: None,
             end,
+            counters_frozen: false,
         })
     }
 
@@ -263,6 +267,7 @@ impl Monitor {
             self.take_telemetry(t)?;
         }
         let (sums, counters, end) = (&mut self.sums, &mut self.hal_counters, self.end);
+        let frozen = self.counters_frozen;
         drain(&mut self.hal_sub, &mut self.lost, |h| {
             if let RunEnd::Cycle(c) = end
                 && h.cycle > c
@@ -273,7 +278,9 @@ impl Monitor {
             add(&mut sums.send, h.send_ns);
             add(&mut sums.reply_wait, h.reply_wait_ns);
             add(&mut sums.finish, h.finish_ns);
-            *counters = h.counters;
+            if !frozen {
+                *counters = h.counters;
+            }
         });
         Ok(())
     }
@@ -338,6 +345,17 @@ impl Monitor {
         }
         self.last_tel = Some(t);
         Ok(())
+    }
+
+    /// The run is over (real time: the simulated duration is reached); from now on the hal's
+    /// counters stay as they are. Stopping the daemons stops the controller first, and the hal
+    /// then cycles without commands until it is stopped: its watchdog trips then, by design,
+    /// and that trip is the stop sequence's, not the run's. (Lockstep needs no freeze: its
+    /// cycles past the end are left out by number.)
+    pub fn end_of_run(&mut self) {
+        if matches!(self.end, RunEnd::Time(_)) {
+            self.counters_frozen = true;
+        }
     }
 
     /// Simulated time of the newest truth sample, s.

@@ -1,7 +1,9 @@
 # Hardware-in-the-loop run, executed inside scripts/vcan-vm (real SocketCAN vcan0..3).
 # Writes under $KEEL_OUT: report.json (stand + 50 N push), can.log (candump -L of every bus
 # during that run), flood.json (a run while cangen floods vcan1 with junk frames),
-# busdown.json (a run during which vcan1 goes down for 0.2 s of simulated time and comes back).
+# busdown.json (a run during which vcan1 goes down for 0.2 s of simulated time and comes back),
+# latency.json (`keel latency` on vcan0 beside a raw SocketCAN socket; TCG timing, shape only),
+# record.json (a run recorded with `keel sim --record`: the buses through raw sockets).
 set -u
 out=${KEEL_OUT:?}
 scratch=/tmp/hil
@@ -35,4 +37,10 @@ wait "$flood" 2>/dev/null
 # done, so the outage is 200 periods however fast or slow the VM runs.
 keel sim --lockstep --duration 5 --bus socketcan --json --instance hil3 \
     --at '2=ip link set vcan1 down' --at '2.2=ip link set vcan1 up' > "$out/busdown.json"
+status=$?
+[ "$status" -eq 0 ] || { echo "keel sim (bus down) failed ($status)" >&2; exit "$status"; }
+
+keel latency --bus vcan0 --count 100 --interval 2000 --json > "$out/latency.json" || exit $?
+keel sim --lockstep --duration 1 --bus socketcan --json --instance hil4 \
+    --record "$scratch/run.mcap" > "$out/record.json"
 exit $?

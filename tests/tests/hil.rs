@@ -115,6 +115,37 @@ fn full_stack_over_real_socketcan_in_a_vm() {
         (d["sim_time_s"].as_f64().unwrap() - 5.0).abs() < 0.01,
         "{d}"
     );
+    // `keel latency` over real SocketCAN: the hal's bus back-end beside a raw socket on vcan0
+    // (TCG timing means nothing; every round trip answered, and both measured).
+    let l = report(&out.join("latency.json"));
+    let can = &l["transports"][1];
+    assert!(can["transport"].as_str().unwrap().contains("vcan0"), "{l}");
+    for side in ["keel", "reference"] {
+        assert_eq!(can[side]["samples"], 100, "{side}: {l}");
+    }
+    assert!(
+        can["reference_name"]
+            .as_str()
+            .unwrap()
+            .contains("SocketCAN"),
+        "{l}"
+    );
+    // `keel sim --record` on SocketCAN: each bus recorded through a raw socket, both ways.
+    let rec = report(&out.join("record.json"));
+    let topics = &rec["recording"]["topics"];
+    for bus in ["vcan0", "vcan1", "vcan2", "vcan3"] {
+        let n = topics[format!("/keel/can/{bus}")]["messages"]
+            .as_u64()
+            .unwrap_or(0);
+        assert!(
+            n >= 2 * 3 * 1000,
+            "{bus}: a command and a reply per joint per cycle: {rec}"
+        );
+    }
+    assert!(
+        topics["/keel/plant/truth"]["messages"].as_u64().unwrap() > 1000,
+        "{rec}"
+    );
     // No wall-clock guard decided anything in any of the three runs.
     for (name, run) in [("stand", &r), ("flood", &f), ("bus down", &d)] {
         assert_eq!(run["lockstep_stalls"], 0, "{name}: {run}");

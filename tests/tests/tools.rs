@@ -159,9 +159,10 @@ impl Drop for Kill {
 fn stat_and_latency_attach_to_a_running_simulation() {
     let _lock = keel_tests::lockstep_lock();
     let instance = keel_tests::unique_instance("stat");
+    // Long enough to outlast the test however fast lockstep runs; killed at the end.
     let _sim = Kill(
         keel_tests::keel()
-            .args(["sim", "--lockstep", "--duration", "600", "--json"])
+            .args(["sim", "--lockstep", "--duration", "3600", "--json"])
             .args(["--instance", &instance])
             .stdout(Stdio::null())
             .stderr(Stdio::null())

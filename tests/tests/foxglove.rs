@@ -60,7 +60,10 @@ fn a_websocket_client_receives_messages_on_every_advertised_channel() {
         s.set_read_timeout(Some(Duration::from_millis(500)))
             .unwrap();
     }
-    // Channels are advertised as the server creates them (on each topic's first message).
+    // The server creates every channel before it takes a client, so the first advertisement
+    // names them all (a channel created later races the client's subscription in the
+    // `foxglove` crate, which refuses a subscription that comes too soon).
+    let mut advertisements = 0;
     let mut channels: std::collections::BTreeMap<u64, String> = Default::default();
     let mut received: std::collections::BTreeMap<String, u64> = Default::default();
     let mut subscribed: std::collections::BTreeSet<u64> = Default::default();
@@ -69,7 +72,16 @@ fn a_websocket_client_receives_messages_on_every_advertised_channel() {
         match ws.read() {
             Ok(Message::Text(t)) => {
                 let m: Value = serde_json::from_str(&t).unwrap();
+                // Level 2 is an error (e.g. a refused subscription).
+                assert!(
+                    !(m["op"] == "status" && m["level"] == 2),
+                    "the server says: {m}"
+                );
                 if m["op"] == "advertise" {
+                    advertisements += 1;
+                    if advertisements == 1 {
+                        assert_eq!(m["channels"].as_array().unwrap().len(), 10, "{m}");
+                    }
                     for c in m["channels"].as_array().unwrap() {
                         assert_eq!(c["encoding"], "json", "{c}");
                         assert_eq!(c["schemaEncoding"], "jsonschema", "{c}");

@@ -45,6 +45,15 @@ pub mod topic {
     }
 }
 
+// Schema names.
+const STATE_SCHEMA: &str = "keel.JointStateSample";
+const COMMAND_SCHEMA: &str = "keel.JointCommandSample";
+const TELEMETRY_SCHEMA: &str = "keel.ControllerTelemetry";
+const HAL_SCHEMA: &str = "keel.HalTelemetry";
+const TRUTH_SCHEMA: &str = "keel.PlantTruth";
+const TIMING_SCHEMA: &str = "keel.TimingSample";
+const FRAME_SCHEMA: &str = "keel.CanFrame";
+
 /// Where the messages go.
 pub trait Sink {
     /// Declares a channel; returns its id for [`Sink::write`].
@@ -95,12 +104,18 @@ pub fn telemetry_json(t: &ControllerTelemetry) -> Value {
         "steps_taken": t.steps_taken, "mpc_status": t.mpc_status, "mpc_solves": t.mpc_solves,
         "mpc_failures": t.mpc_failures, "mpc_fallback_ticks": t.mpc_fallback_ticks,
         "mpc_solve_time_us": t.mpc_solve_time_us, "mpc_iterations": t.mpc_iterations,
+        "fault": fault_name(t.fault), "fault_id": t.fault, "fault_joint": t.fault_joint,
     })
 }
 
 /// `{x, y}` of a pair, as floats.
 fn xy(v: [f64; 2]) -> Value {
     json!({"x": v[0], "y": v[1]})
+}
+
+/// `{x, y, z}` of a triple, as floats (NaN/inf become null).
+fn xyz(v: [f64; 3]) -> Value {
+    json!({"x": f(v[0]), "y": f(v[1]), "z": f(v[2])})
 }
 
 fn f(v: f64) -> Value {
@@ -120,12 +135,26 @@ pub fn mode_name(m: u32) -> &'static str {
 
 /// The name of a support phase.
 pub fn phase_name(p: u32) -> &'static str {
-    match p {
-        0 => "double_support",
-        1 => "weight_shift",
-        2 => "capture_step",
-        3 => "foot_lift",
-        _ => "unknown",
+    match ipc_types::Phase::from_u32(p) {
+        Some(ipc_types::Phase::Double) => "double_support",
+        Some(ipc_types::Phase::Shift) => "weight_shift",
+        Some(ipc_types::Phase::Step) => "capture_step",
+        Some(ipc_types::Phase::Lift) => "foot_lift",
+        None => "unknown",
+    }
+}
+
+/// The name of a fault code (which check made the controller fault).
+pub fn fault_name(c: u32) -> &'static str {
+    match ipc_types::FaultCode::from_u32(c) {
+        Some(ipc_types::FaultCode::None) => "none",
+        Some(ipc_types::FaultCode::TooFewJoints) => "too_few_joints",
+        Some(ipc_types::FaultCode::BadPeriod) => "bad_period",
+        Some(ipc_types::FaultCode::NonFinitePosition) => "non_finite_position",
+        Some(ipc_types::FaultCode::NonFiniteVelocity) => "non_finite_velocity",
+        Some(ipc_types::FaultCode::NonFiniteTorque) => "non_finite_torque",
+        Some(ipc_types::FaultCode::PostureUnreachable) => "posture_unreachable",
+        None => "unknown",
     }
 }
 
@@ -159,7 +188,7 @@ pub fn hal_json(h: &HalTelemetry) -> Value {
 pub fn truth_json(t: &PlantTruth) -> Value {
     let foot = |ft: &ipc_types::FootTruth| {
         json!({
-            "ankle": {"x": f(ft.ankle_m[0]), "y": f(ft.ankle_m[1]), "z": f(ft.ankle_m[2])},
+            "ankle": xyz(ft.ankle_m), "yaw_rad": f(ft.yaw_rad),
             "cop": xy(ft.cop_m), "normal_force_n": f(ft.normal_force_n),
             "in_contact": ft.in_contact != 0,
         })
@@ -167,8 +196,9 @@ pub fn truth_json(t: &PlantTruth) -> Value {
     json!({
         "seq": t.header.seq, "stamp_ns": t.header.stamp_ns, "sim_time_s": f(t.sim_time_s),
         "periods": t.periods,
-        "com": {"x": f(t.com_m[0]), "y": f(t.com_m[1]), "z": f(t.com_m[2])},
-        "com_vel": xy(t.com_vel_m_s), "cop": xy(t.cop_m),
+        "com": xyz(t.com_m), "com_vel": xyz(t.com_vel_m_s),
+        "com_acc_z_m_s2": f(t.com_acc_z_m_s2), "yaw_rad": f(t.yaw_rad),
+        "yaw_rate_rad_s": f(t.yaw_rate_rad_s), "cop": xy(t.cop_m),
         "external_force_n": xy(t.external_force_n),
         "left_foot": foot(&t.feet[0]), "right_foot": foot(&t.feet[1]),
         "fell": t.fell != 0, "fell_at_s": f(t.fell_at_s), "command_frames": t.command_frames,
@@ -431,6 +461,105 @@ impl<S: Sink> Writer<S> {
         Ok(())
     }
 
+    /// Creates every channel an instance with these buses (and, with `truth`, a plant) can
+    /// publish on, before any message, with the schema of a representative sample (the same
+    /// shape as every sample). A live server needs them all before it lets a client in: the
+    /// `foxglove` crate (0.30) advertises a channel created while a client is connected before
+    /// it can take that client's subscription, and refuses one that comes at once ("Unknown
+    /// channel ID"); channels that exist when a client connects are advertised in full first.
+    pub fn declare_channels(&mut self, truth: bool) -> anyhow::Result<()> {
+        let joints = self.joint_names.len().clamp(1, ipc_types::MAX_JOINTS) as u32;
+        let state = ipc_types::JointStateSample {
+            joint_count: joints,
+            ..Default::default()
+        };
+        let command = ipc_types::JointCommandSample {
+            joint_count: joints,
+            ..Default::default()
+        };
+        let mut decls = vec![
+            (
+                topic::STATES.to_string(),
+                STATE_SCHEMA,
+                self.state_json(&state),
+            ),
+            (
+                topic::COMMANDS.to_string(),
+                COMMAND_SCHEMA,
+                self.command_json(&command),
+            ),
+            (
+                topic::TELEMETRY.to_string(),
+                TELEMETRY_SCHEMA,
+                telemetry_json(&ControllerTelemetry::default()),
+            ),
+            (
+                topic::HAL.to_string(),
+                HAL_SCHEMA,
+                hal_json(&HalTelemetry::default()),
+            ),
+            (
+                topic::TIMING.to_string(),
+                TIMING_SCHEMA,
+                timing_json(&ipc_types::timing::TimingSample::default()),
+            ),
+        ];
+        if truth {
+            decls.push((
+                topic::TRUTH.to_string(),
+                TRUTH_SCHEMA,
+                truth_json(&PlantTruth::default()),
+            ));
+        }
+        for bus in &self.buses {
+            decls.push((
+                topic::can(bus),
+                FRAME_SCHEMA,
+                frame_json(0, 0, 8, &[0; 8], false),
+            ));
+        }
+        for (topic, schema_name, sample) in decls {
+            if !self.channels.contains_key(&topic) {
+                let id = self
+                    .sink
+                    .add_channel(&topic, schema_name, &schema_of(&sample))?;
+                self.channels.insert(topic, id);
+            }
+        }
+        Ok(())
+    }
+
+    /// JSON of a joint-state sample.
+    fn state_json(&self, s: &ipc_types::JointStateSample) -> Value {
+        let k = (s.joint_count as usize).min(ipc_types::MAX_JOINTS);
+        json!({
+            "seq": s.header.seq, "stamp_ns": s.header.stamp_ns,
+            "command_seq": s.command_seq, "hal_flags": s.hal_flags,
+            "joints": joints_json(&self.joint_names, &s.joints[..k]),
+        })
+    }
+
+    /// JSON of a joint-command sample.
+    fn command_json(&self, c: &ipc_types::JointCommandSample) -> Value {
+        let k = (c.joint_count as usize).min(ipc_types::MAX_JOINTS);
+        let joints: Vec<Value> = c.joints[..k]
+            .iter()
+            .enumerate()
+            .map(|(i, j)| {
+                json!({
+                    "name": self.joint_name(i),
+                    "position_rad": f(j.position_rad), "velocity_rad_s": f(j.velocity_rad_s),
+                    "kp_nm_per_rad": f(j.kp_nm_per_rad), "kd_nm_s_per_rad": f(j.kd_nm_s_per_rad),
+                    "torque_ff_nm": f(j.torque_ff_nm),
+                })
+            })
+            .collect();
+        json!({
+            "seq": c.header.seq, "stamp_ns": c.header.stamp_ns,
+            "state_seq": c.state_seq, "joint_count": c.joint_count, "joints": joints,
+        })
+    }
+
     fn joint_name(&self, i: usize) -> String {
         self.joint_names
             .get(i)
@@ -438,95 +567,137 @@ impl<S: Sink> Writer<S> {
             .unwrap_or_else(|| format!("joint{i}"))
     }
 
-    /// Writes a batch; returns the number of messages written.
+    /// Writes a batch in time order across topics; returns the number of messages written.
+    ///
+    /// Time order matters to a live viewer: the Foxglove server drops a slow client's oldest
+    /// queued messages, so a batch written topic by topic would lose whole topics (those written
+    /// first) whenever the client lags; interleaved, the losses fall on every topic alike.
     pub fn write(&mut self, b: Batch) -> anyhow::Result<u64> {
         let n = b.len() as u64;
-        for s in &b.states {
-            let k = (s.joint_count as usize).min(ipc_types::MAX_JOINTS);
-            let msg = json!({
-                "seq": s.header.seq, "stamp_ns": s.header.stamp_ns,
-                "command_seq": s.command_seq, "hal_flags": s.hal_flags,
-                "joints": joints_json(&self.joint_names, &s.joints[..k]),
-            });
-            self.emit(
-                topic::STATES,
-                "keel.JointStateSample",
-                s.header.stamp_ns,
-                &msg,
-            )?;
+        // (stamp, kind, index into that kind's list); a stable sort keeps each topic's order.
+        #[derive(Clone, Copy)]
+        enum Kind {
+            State,
+            Command,
+            Tel,
+            Hal,
+            Truth,
+            Timing,
+            Can,
+            Raw,
         }
-        for c in &b.commands {
-            let k = (c.joint_count as usize).min(ipc_types::MAX_JOINTS);
-            let joints: Vec<Value> = c.joints[..k]
+        let mut order: Vec<(u64, Kind, usize)> = Vec::with_capacity(b.len());
+        order.extend(
+            b.states
                 .iter()
                 .enumerate()
-                .map(|(i, j)| {
-                    json!({
-                        "name": self.joint_name(i),
-                        "position_rad": f(j.position_rad), "velocity_rad_s": f(j.velocity_rad_s),
-                        "kp_nm_per_rad": f(j.kp_nm_per_rad), "kd_nm_s_per_rad": f(j.kd_nm_s_per_rad),
-                        "torque_ff_nm": f(j.torque_ff_nm),
-                    })
-                })
-                .collect();
-            let msg = json!({
-                "seq": c.header.seq, "stamp_ns": c.header.stamp_ns,
-                "state_seq": c.state_seq, "joint_count": c.joint_count, "joints": joints,
-            });
-            self.emit(
-                topic::COMMANDS,
-                "keel.JointCommandSample",
-                c.header.stamp_ns,
-                &msg,
-            )?;
-        }
-        for t in &b.tel {
-            self.emit(
-                topic::TELEMETRY,
-                "keel.ControllerTelemetry",
-                t.header.stamp_ns,
-                &telemetry_json(t),
-            )?;
-        }
-        for h in &b.hal {
-            self.emit(
-                topic::HAL,
-                "keel.HalTelemetry",
-                h.header.stamp_ns,
-                &hal_json(h),
-            )?;
-        }
-        for t in &b.truth {
-            self.emit(
-                topic::TRUTH,
-                "keel.PlantTruth",
-                t.header.stamp_ns,
-                &truth_json(t),
-            )?;
-        }
-        for t in &b.timing {
-            self.emit(
-                topic::TIMING,
-                "keel.TimingSample",
-                t.header.stamp_ns,
-                &timing_json(t),
-            )?;
-        }
-        for (bus, fr) in &b.can {
-            let topic = topic::can(&self.buses[*bus]);
-            let msg = frame_json(fr.stamp_ns, fr.id, fr.len, &fr.data, fr.flags & 1 != 0);
-            self.emit(&topic, "keel.CanFrame", fr.stamp_ns, &msg)?;
-        }
-        for (bus, at, fr) in &b.raw {
-            let ext = fr.id & libc::CAN_EFF_FLAG != 0;
-            let mask = if ext {
-                libc::CAN_EFF_MASK
-            } else {
-                libc::CAN_SFF_MASK
-            };
-            let topic = topic::can(&self.buses[*bus]);
-            let msg = frame_json(*at, fr.id & mask, fr.len, &fr.data, ext);
-            self.emit(&topic, "keel.CanFrame", *at, &msg)?;
+                .map(|(i, s)| (s.header.stamp_ns, Kind::State, i)),
+        );
+        order.extend(
+            b.commands
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (c.header.stamp_ns, Kind::Command, i)),
+        );
+        order.extend(
+            b.tel
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (t.header.stamp_ns, Kind::Tel, i)),
+        );
+        order.extend(
+            b.hal
+                .iter()
+                .enumerate()
+                .map(|(i, h)| (h.header.stamp_ns, Kind::Hal, i)),
+        );
+        order.extend(
+            b.truth
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (t.header.stamp_ns, Kind::Truth, i)),
+        );
+        order.extend(
+            b.timing
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (t.header.stamp_ns, Kind::Timing, i)),
+        );
+        order.extend(
+            b.can
+                .iter()
+                .enumerate()
+                .map(|(i, (_, f))| (f.stamp_ns, Kind::Can, i)),
+        );
+        order.extend(
+            b.raw
+                .iter()
+                .enumerate()
+                .map(|(i, (_, at, _))| (*at, Kind::Raw, i)),
+        );
+        order.sort_by_key(|&(stamp, _, _)| stamp);
+        for (_, kind, i) in order {
+            match kind {
+                Kind::State => {
+                    let s = &b.states[i];
+                    let msg = self.state_json(s);
+                    self.emit(topic::STATES, STATE_SCHEMA, s.header.stamp_ns, &msg)?;
+                }
+                Kind::Command => {
+                    let c = &b.commands[i];
+                    let msg = self.command_json(c);
+                    self.emit(topic::COMMANDS, COMMAND_SCHEMA, c.header.stamp_ns, &msg)?;
+                }
+                Kind::Tel => {
+                    let t = &b.tel[i];
+                    self.emit(
+                        topic::TELEMETRY,
+                        TELEMETRY_SCHEMA,
+                        t.header.stamp_ns,
+                        &telemetry_json(t),
+                    )?;
+                }
+                Kind::Hal => {
+                    let h = &b.hal[i];
+                    self.emit(topic::HAL, HAL_SCHEMA, h.header.stamp_ns, &hal_json(h))?;
+                }
+                Kind::Truth => {
+                    let t = &b.truth[i];
+                    self.emit(
+                        topic::TRUTH,
+                        TRUTH_SCHEMA,
+                        t.header.stamp_ns,
+                        &truth_json(t),
+                    )?;
+                }
+                Kind::Timing => {
+                    let t = &b.timing[i];
+                    self.emit(
+                        topic::TIMING,
+                        TIMING_SCHEMA,
+                        t.header.stamp_ns,
+                        &timing_json(t),
+                    )?;
+                }
+                Kind::Can => {
+                    let (bus, fr) = &b.can[i];
+                    let topic = topic::can(&self.buses[*bus]);
+                    let msg = frame_json(fr.stamp_ns, fr.id, fr.len, &fr.data, fr.flags & 1 != 0);
+                    self.emit(&topic, FRAME_SCHEMA, fr.stamp_ns, &msg)?;
+                }
+                Kind::Raw => {
+                    let (bus, at, fr) = &b.raw[i];
+                    let ext = fr.id & libc::CAN_EFF_FLAG != 0;
+                    let mask = if ext {
+                        libc::CAN_EFF_MASK
+                    } else {
+                        libc::CAN_SFF_MASK
+                    };
+                    let topic = topic::can(&self.buses[*bus]);
+                    let msg = frame_json(*at, fr.id & mask, fr.len, &fr.data, ext);
+                    self.emit(&topic, FRAME_SCHEMA, *at, &msg)?;
+                }
+            }
         }
         for (t, lost, skipped) in b.losses {
             if lost > 0 || skipped > 0 {
@@ -560,6 +731,12 @@ impl<S: Sink> Collector<S> {
             sampler,
             writer: Writer::new(sink, joint_names, buses),
         })
+    }
+
+    /// Creates every channel the attached instance can publish on ([`Writer::declare_channels`]).
+    pub fn declare_channels(&mut self) -> anyhow::Result<()> {
+        let truth = self.sampler.att.truth.is_some();
+        self.writer.declare_channels(truth)
     }
 
     /// Takes everything new and writes it; returns the number of messages written.
@@ -690,4 +867,182 @@ pub fn shm_bus_names(robot: &keel_robot::RobotConfig) -> Vec<String> {
         .iter()
         .filter_map(|b| b.interface.strip_prefix("shm:").map(str::to_string))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn truth_json_carries_the_plants_height_heading_and_foot_headings() {
+        let foot = |yaw_rad| ipc_types::FootTruth {
+            yaw_rad,
+            ..Default::default()
+        };
+        let t = PlantTruth {
+            com_m: [0.1, -0.2, 0.83],
+            com_vel_m_s: [0.3, -0.4, 0.05],
+            com_acc_z_m_s2: -0.7,
+            yaw_rad: 7.0,
+            yaw_rate_rad_s: -0.25,
+            feet: [foot(0.125), foot(-0.5)],
+            ..Default::default()
+        };
+        let j = truth_json(&t);
+        assert_eq!(j["com"]["z"], 0.83);
+        assert_eq!(j["com_vel"]["z"], 0.05, "{j}");
+        assert_eq!(j["com_acc_z_m_s2"], -0.7);
+        assert_eq!(j["yaw_rad"], 7.0, "not wrapped");
+        assert_eq!(j["yaw_rate_rad_s"], -0.25);
+        assert_eq!(j["left_foot"]["yaw_rad"], 0.125);
+        assert_eq!(j["right_foot"]["yaw_rad"], -0.5);
+        // The schema a viewer gets names them.
+        let schema = schema_of(&j);
+        for k in ["com_acc_z_m_s2", "yaw_rad", "yaw_rate_rad_s"] {
+            assert_eq!(schema["properties"][k]["type"], "number", "{k}: {schema}");
+        }
+        assert_eq!(
+            schema["properties"]["com_vel"]["properties"]["z"]["type"],
+            "number"
+        );
+        assert_eq!(
+            schema["properties"]["left_foot"]["properties"]["yaw_rad"]["type"],
+            "number"
+        );
+    }
+
+    /// A sink that keeps the topic of every message, in the order written.
+    #[derive(Default)]
+    struct Topics {
+        names: Vec<String>,
+        written: Vec<String>,
+    }
+
+    impl Sink for Topics {
+        fn add_channel(&mut self, topic: &str, _: &str, _: &Value) -> anyhow::Result<u16> {
+            self.names.push(topic.to_string());
+            Ok((self.names.len() - 1) as u16)
+        }
+        fn write(&mut self, channel: u16, _: u64, _: &[u8]) -> anyhow::Result<()> {
+            self.written.push(self.names[usize::from(channel)].clone());
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_batch_is_written_in_time_order_across_topics() {
+        let stamped = |stamp_ns| ipc_types::Header {
+            stamp_ns,
+            ..Default::default()
+        };
+        let mut b = Batch::default();
+        for ns in [10, 40] {
+            b.tel.push(ControllerTelemetry {
+                header: stamped(ns),
+                ..Default::default()
+            });
+        }
+        for ns in [20, 30] {
+            b.hal.push(HalTelemetry {
+                header: stamped(ns),
+                ..Default::default()
+            });
+        }
+        b.truth.push(PlantTruth {
+            header: stamped(5),
+            ..Default::default()
+        });
+        let mut w = Writer::new(Topics::default(), Vec::new(), Vec::new());
+        assert_eq!(w.write(b).unwrap(), 5);
+        assert_eq!(
+            w.into_sink().written,
+            [
+                topic::TRUTH,
+                topic::TELEMETRY,
+                topic::HAL,
+                topic::HAL,
+                topic::TELEMETRY
+            ]
+        );
+    }
+
+    /// A sink that keeps each channel's topic and schema.
+    #[derive(Default)]
+    struct Schemas(Vec<(String, String, Value)>);
+
+    impl Sink for Schemas {
+        fn add_channel(&mut self, topic: &str, name: &str, schema: &Value) -> anyhow::Result<u16> {
+            self.0
+                .push((topic.to_string(), name.to_string(), schema.clone()));
+            Ok((self.0.len() - 1) as u16)
+        }
+        fn write(&mut self, _: u16, _: u64, _: &[u8]) -> anyhow::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn declared_channels_have_the_schemas_of_real_messages() {
+        let names: Vec<String> = (0..12).map(|i| format!("j{i}")).collect();
+        let buses = vec!["can0".to_string(), "can1".to_string()];
+        let mut w = Writer::new(Schemas::default(), names, buses);
+        w.declare_channels(true).unwrap();
+        // Declaring again adds nothing.
+        w.declare_channels(true).unwrap();
+        let declared = w.into_sink().0;
+        let topics: Vec<&str> = declared.iter().map(|(t, _, _)| t.as_str()).collect();
+        assert_eq!(
+            topics,
+            [
+                topic::STATES,
+                topic::COMMANDS,
+                topic::TELEMETRY,
+                topic::HAL,
+                topic::TIMING,
+                topic::TRUTH,
+                "/keel/can/can0",
+                "/keel/can/can1"
+            ]
+        );
+        // A sample with other values has the same schema as the declared one.
+        let real = PlantTruth {
+            sim_time_s: 1.5,
+            com_m: [0.1, 0.2, 0.8],
+            yaw_rad: 0.3,
+            fell: 1,
+            ..Default::default()
+        };
+        let (_, name, schema) = &declared[5];
+        assert_eq!(name, TRUTH_SCHEMA);
+        assert_eq!(*schema, schema_of(&truth_json(&real)));
+        let frame = frame_json(123, 0x7ff, 8, &[1, 2, 3, 4, 5, 6, 7, 8], false);
+        assert_eq!(declared[6].2, schema_of(&frame));
+        // The joint arrays carry the shape of one joint.
+        assert_eq!(
+            declared[0].2["properties"]["joints"]["items"]["properties"]["position_rad"]["type"],
+            "number"
+        );
+        // Without a plant, no truth channel.
+        let mut w = Writer::new(Schemas::default(), Vec::new(), Vec::new());
+        w.declare_channels(false).unwrap();
+        assert!(w.into_sink().0.iter().all(|(t, _, _)| t != topic::TRUTH));
+    }
+
+    #[test]
+    fn telemetry_json_names_the_phase_and_the_fault() {
+        let t = ControllerTelemetry {
+            phase: ipc_types::Phase::Step as u32,
+            fault: ipc_types::FaultCode::NonFiniteTorque as u32,
+            fault_joint: 7,
+            ..Default::default()
+        };
+        let j = telemetry_json(&t);
+        assert_eq!(j["phase"], "capture_step");
+        assert_eq!(j["fault"], "non_finite_torque");
+        assert_eq!(j["fault_id"], 5);
+        assert_eq!(j["fault_joint"], 7);
+        assert_eq!(phase_name(99), "unknown");
+        assert_eq!(fault_name(99), "unknown");
+        assert_eq!(fault_name(0), "none");
+    }
 }

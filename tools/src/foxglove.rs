@@ -80,6 +80,18 @@ pub fn run(a: &FoxgloveArgs) -> anyhow::Result<()> {
     attach::wait_live(&instance, Duration::from_secs(10))?;
     let (text, origin) = crate::sim::robot_config_text(a.config.as_deref())?;
     let robot = keel_robot::RobotConfig::from_toml(&text, &origin)?;
+    let att = Attached::open(&instance, false, None)?;
+    let mut c = Collector::new(
+        att,
+        FoxgloveSink {
+            channels: Vec::new(),
+        },
+        channels::joint_names(&robot),
+        &channels::socketcan_buses(&robot),
+    )
+    .context("attaching")?;
+    // Every channel exists before a client can connect (see `Writer::declare_channels`).
+    c.declare_channels()?;
     let server = foxglove::WebSocketServer::new()
         .name(format!("keel {instance}"))
         .bind(a.host.clone(), a.port)
@@ -95,16 +107,6 @@ pub fn run(a: &FoxgloveArgs) -> anyhow::Result<()> {
     } else {
         eprintln!("keel foxglove: instance {instance} on {url} (Ctrl-C stops)");
     }
-    let att = Attached::open(&instance, false, None)?;
-    let mut c = Collector::new(
-        att,
-        FoxgloveSink {
-            channels: Vec::new(),
-        },
-        channels::joint_names(&robot),
-        &channels::socketcan_buses(&robot),
-    )
-    .context("attaching")?;
     let t0 = Instant::now();
     let mut last_data = Instant::now();
     loop {

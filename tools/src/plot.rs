@@ -130,79 +130,105 @@ fn bounds(points: impl Iterator<Item = (f64, f64)>, pad: f64) -> ((f64, f64), (f
     ((x0 - pad, x1 + pad), (y0 - pad, y1 + pad))
 }
 
+/// A point of a plot, (x, y).
+type Point = (f64, f64);
+
+/// CoM, ZMP and capture point tracks, the soles' outlines, and the frame they are in.
+type TopView = (
+    Vec<Point>,
+    Vec<Point>,
+    Vec<Point>,
+    Vec<Vec<Point>>,
+    &'static str,
+);
+
 /// CoM, ZMP (CoP) and capture point from above, with the support polygons: in the world
 /// frame from the plant's truth when the recording has it, else in the controller's support
 /// frame with the nominal stance.
 fn topview(d: &Data, robot: &keel_robot::RobotConfig, out: &Path) -> Res {
     let g = &robot.geometry;
     let omega = g.omega();
-    let (com, zmp, cp, feet, frame): (Vec<_>, Vec<_>, Vec<_>, Vec<[f64; 4]>, &str) =
-        if !d.truth.is_empty() {
-            let com: Vec<(f64, f64)> = d
-                .truth
-                .iter()
-                .map(|t| (num(t, &["com", "x"]), num(t, &["com", "y"])))
-                .collect();
-            let zmp = d
-                .truth
-                .iter()
-                .map(|t| (num(t, &["cop", "x"]), num(t, &["cop", "y"])))
-                .collect();
-            let cp = d
-                .truth
-                .iter()
-                .map(|t| {
-                    (
-                        num(t, &["com", "x"]) + num(t, &["com_vel", "x"]) / omega,
-                        num(t, &["com", "y"]) + num(t, &["com_vel", "y"]) / omega,
-                    )
-                })
-                .collect();
-            // A sole wherever a foot stood: at the start, and wherever it landed.
-            let mut feet = Vec::new();
-            for (side, key) in [
-                (keel_robot::Leg::Left, "left_foot"),
-                (keel_robot::Leg::Right, "right_foot"),
-            ] {
-                let mut was = false;
-                for t in &d.truth {
-                    let c = t[key]["in_contact"].as_bool().unwrap_or(false);
-                    if c && !was {
-                        let [x0, x1, y0, y1] = g.sole.bounds(side);
-                        let (ax, ay) = (num(t, &[key, "ankle", "x"]), num(t, &[key, "ankle", "y"]));
-                        feet.push([ax + x0, ax + x1, ay + y0, ay + y1]);
-                    }
-                    was = c;
+    // A sole's outline (closed) with its ankle at (ax, ay), turned by the foot's heading.
+    let sole = |side: keel_robot::Leg, ax: f64, ay: f64, yaw: f64| -> Vec<(f64, f64)> {
+        let [x0, x1, y0, y1] = g.sole.bounds(side);
+        let (s, c) = yaw.sin_cos();
+        [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
+            .iter()
+            .map(|&(dx, dy)| (ax + c * dx - s * dy, ay + s * dx + c * dy))
+            .collect()
+    };
+    let (com, zmp, cp, feet, frame): TopView = if !d.truth.is_empty() {
+        let com: Vec<(f64, f64)> = d
+            .truth
+            .iter()
+            .map(|t| (num(t, &["com", "x"]), num(t, &["com", "y"])))
+            .collect();
+        let zmp = d
+            .truth
+            .iter()
+            .map(|t| (num(t, &["cop", "x"]), num(t, &["cop", "y"])))
+            .collect();
+        // The plant's pendulum frequency at each instant, ω² = (g + z̈)/z (its body height
+        // varies); the nominal one where a recording lacks the height.
+        let cp = d
+            .truth
+            .iter()
+            .map(|t| {
+                let w2 = (g.gravity_m_s2 + num(t, &["com_acc_z_m_s2"])) / num(t, &["com", "z"]);
+                let omega = if w2.is_finite() && w2 > 0.0 {
+                    w2.sqrt()
+                } else {
+                    omega
+                };
+                (
+                    num(t, &["com", "x"]) + num(t, &["com_vel", "x"]) / omega,
+                    num(t, &["com", "y"]) + num(t, &["com_vel", "y"]) / omega,
+                )
+            })
+            .collect();
+        // A sole wherever a foot stood: at the start, and wherever it landed.
+        let mut feet = Vec::new();
+        for (side, key) in [
+            (keel_robot::Leg::Left, "left_foot"),
+            (keel_robot::Leg::Right, "right_foot"),
+        ] {
+            let mut was = false;
+            for t in &d.truth {
+                let c = t[key]["in_contact"].as_bool().unwrap_or(false);
+                if c && !was {
+                    let yaw = t[key]["yaw_rad"].as_f64().unwrap_or(0.0);
+                    let (ax, ay) = (num(t, &[key, "ankle", "x"]), num(t, &[key, "ankle", "y"]));
+                    feet.push(sole(side, ax, ay, yaw));
                 }
+                was = c;
             }
-            (com, zmp, cp, feet, "world frame, plant truth")
-        } else {
-            let p = |k: &str| -> Vec<(f64, f64)> {
-                d.tel
-                    .iter()
-                    .map(|t| (num(t, &[k, "x"]), num(t, &[k, "y"])))
-                    .collect()
-            };
-            let mut feet = Vec::new();
-            for side in keel_robot::Leg::BOTH {
-                let [x0, x1, y0, y1] = g.sole.bounds(side);
-                let ay = side.side() * g.hip_width_m / 2.0;
-                feet.push([x0, x1, ay + y0, ay + y1]);
-            }
-            (
-                p("com"),
-                p("zmp_estimated"),
-                p("capture_point"),
-                feet,
-                "support frame, controller estimate, nominal stance",
-            )
+        }
+        (com, zmp, cp, feet, "world frame, plant truth")
+    } else {
+        let p = |k: &str| -> Vec<(f64, f64)> {
+            d.tel
+                .iter()
+                .map(|t| (num(t, &[k, "x"]), num(t, &[k, "y"])))
+                .collect()
         };
+        let mut feet = Vec::new();
+        for side in keel_robot::Leg::BOTH {
+            feet.push(sole(side, 0.0, side.side() * g.hip_width_m / 2.0, 0.0));
+        }
+        (
+            p("com"),
+            p("zmp_estimated"),
+            p("capture_point"),
+            feet,
+            "support frame, controller estimate, nominal stance",
+        )
+    };
     let all = com
         .iter()
         .chain(&zmp)
         .chain(&cp)
         .copied()
-        .chain(feet.iter().flat_map(|f| [(f[0], f[2]), (f[1], f[3])]));
+        .chain(feet.iter().flatten().copied());
     let ((x0, x1), (y0, y1)) = bounds(all, 0.02);
     // Equal scales on both axes.
     let span = (x1 - x0).max(y1 - y0);
@@ -229,14 +255,7 @@ fn topview(d: &Data, robot: &keel_robot::RobotConfig, out: &Path) -> Res {
         .y_desc("y (m)")
         .draw()
         .map_err(err)?;
-    for (i, f) in feet.iter().enumerate() {
-        let poly = vec![
-            (f[0], f[2]),
-            (f[1], f[2]),
-            (f[1], f[3]),
-            (f[0], f[3]),
-            (f[0], f[2]),
-        ];
+    for (i, poly) in feet.into_iter().enumerate() {
         let s = chart
             .draw_series(std::iter::once(PathElement::new(
                 poly,

@@ -265,6 +265,7 @@ fn view(
             "zmp_desired": t.zmp_desired_m, "zmp_margin_m": t.zmp_margin_m,
             "capture_point": t.capture_point_m, "capture_point_margin_m": t.capture_point_margin_m,
             "phase": crate::channels::phase_name(t.phase),
+            "fault": crate::channels::fault_name(t.fault), "fault_joint": t.fault_joint,
             "mode": crate::channels::mode_name(t.mode), "steps_taken": t.steps_taken,
             "observer_force_n": t.observer_force_n,
         })),

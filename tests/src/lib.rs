@@ -132,6 +132,24 @@ pub fn keel_sim(tag: &str, args: &[&str]) -> SimRun {
     keel_sim_unlocked(tag, args)
 }
 
+/// `keel sim --lockstep --bus shm --duration <s> --scenario tests/scenarios/<file>` plus
+/// `extra`, through [`keel_sim`].
+pub fn sim_scenario(file: &str, duration_s: f64, extra: &[&str]) -> SimRun {
+    let path = scenario(file);
+    let d = duration_s.to_string();
+    let mut args = vec![
+        "--lockstep",
+        "--bus",
+        "shm",
+        "--duration",
+        &d,
+        "--scenario",
+        path.to_str().expect("a UTF-8 path"),
+    ];
+    args.extend_from_slice(extra);
+    keel_sim(file, &args)
+}
+
 /// [`keel_sim`] for a caller that holds the simulation lock already.
 pub fn keel_sim_unlocked(tag: &str, args: &[&str]) -> SimRun {
     let instance = unique_instance(tag);

@@ -3,24 +3,7 @@
 //! file in `tests/scenarios/`; where one controller feature is what makes a scenario pass, the
 //! same scenario runs with that feature switched off and must fail.
 
-use keel_tests::{SimRun, keel_sim, scenario};
-
-/// `keel sim --lockstep --bus shm --scenario <file> --duration <s>` plus `extra`.
-fn run(file: &str, duration_s: f64, extra: &[&str]) -> SimRun {
-    let path = scenario(file);
-    let d = duration_s.to_string();
-    let mut args = vec![
-        "--lockstep",
-        "--bus",
-        "shm",
-        "--duration",
-        &d,
-        "--scenario",
-        path.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    keel_sim(file, &args)
-}
+use keel_tests::{SimRun, sim_scenario};
 
 /// The eight push directions of the impulse checks.
 const DIRECTIONS: [&str; 8] = ["px", "pxpy", "py", "nxpy", "nx", "nxny", "ny", "pxny"];
@@ -29,7 +12,7 @@ const DIRECTIONS: [&str; 8] = ["px", "pxpy", "py", "nxpy", "nx", "nxny", "ny", "
 /// excursion (at least 0.5 mm) of where it stood before the push, within `within_s`, with an
 /// overshoot below 30 % of the excursion (well damped) and below the 5 cm of the checklist.
 fn impulse_recovers(file: &str, within_s: f64, extra: &[&str]) -> SimRun {
-    let r = run(file, 5.0, extra);
+    let r = sim_scenario(file, 5.0, extra);
     let rep = &r.report;
     survives_the_push(&r, file);
     assert!(r.bool("recovered"), "{file}: {rep}");
@@ -56,7 +39,7 @@ fn survives_the_push(r: &SimRun, file: &str) {
 #[test]
 fn stand_30_s_keeps_the_zmp_margin_above_2_cm() {
     for controller in ["lqr", "mpc"] {
-        let r = run("stand_30s.toml", 30.0, &["--controller", controller]);
+        let r = sim_scenario("stand_30s.toml", 30.0, &["--controller", controller]);
         let rep = &r.report;
         assert!(!r.bool("fell"), "{controller}: {rep}");
         assert!(r.f64("zmp_margin_min_m") > 0.02, "{controller}: {rep}");
@@ -104,7 +87,7 @@ fn impulse_50_n_for_50_ms_in_8_directions_recovers_within_1_s() {
 #[test]
 fn impulse_100_n_does_not_diverge() {
     for controller in ["lqr", "mpc"] {
-        let r = run("impulse_100n_px.toml", 5.0, &["--controller", controller]);
+        let r = sim_scenario("impulse_100n_px.toml", 5.0, &["--controller", controller]);
         let rep = &r.report;
         assert!(!r.bool("fell"), "{controller}: {rep}");
         assert!(r.bool("recovered"), "{controller}: {rep}");
@@ -114,12 +97,12 @@ fn impulse_100_n_does_not_diverge() {
 
 #[test]
 fn impulse_400_n_beyond_the_ankle_limit_is_survived_by_stepping_and_falls_without() {
-    let r = run("impulse_400n_px.toml", 5.0, &[]);
+    let r = sim_scenario("impulse_400n_px.toml", 5.0, &[]);
     let rep = &r.report;
     assert!(!r.bool("fell"), "{rep}");
     assert!(r.f64("steps_taken") >= 1.0, "{rep}");
     assert!(r.bool("recovered"), "{rep}");
-    let off = run(
+    let off = sim_scenario(
         "impulse_400n_px.toml",
         5.0,
         &["--set", "controller.stepping.enabled=false"],
@@ -135,7 +118,7 @@ fn impulse_400_n_beyond_the_ankle_limit_is_survived_by_stepping_and_falls_withou
 #[test]
 fn sustained_20_n_leaves_under_1_cm_with_the_observer_and_over_1_cm_without() {
     // Run to the push's end, so that the steady-state window (last 0.5 s) lies under the force.
-    let with = run("sustained_20n_2s.toml", 3.0, &[]);
+    let with = sim_scenario("sustained_20n_2s.toml", 3.0, &[]);
     let e = with.f64("steady_state_error_m");
     assert!(!with.bool("fell"), "{}", with.report);
     assert!(e < 0.01, "with the observer: {e} m: {}", with.report);
@@ -147,7 +130,7 @@ fn sustained_20_n_leaves_under_1_cm_with_the_observer_and_over_1_cm_without() {
         with.report
     );
 
-    let without = run(
+    let without = sim_scenario(
         "sustained_20n_2s.toml",
         3.0,
         &["--set", "controller.observer.enabled=false"],
@@ -161,7 +144,7 @@ fn sustained_20_n_leaves_under_1_cm_with_the_observer_and_over_1_cm_without() {
     );
 
     // The sliding-mode term (off by default) reduces the offset without the observer.
-    let robust = run(
+    let robust = sim_scenario(
         "sustained_20n_2s.toml",
         3.0,
         &[
@@ -182,7 +165,7 @@ fn sustained_20_n_leaves_under_1_cm_with_the_observer_and_over_1_cm_without() {
 
 #[test]
 fn step_force_of_30_n_from_half_a_second_does_not_topple_it() {
-    let r = run("step_30n.toml", 5.0, &[]);
+    let r = sim_scenario("step_30n.toml", 5.0, &[]);
     assert!(!r.bool("fell"), "{}", r.report);
     assert!(r.f64("steady_state_error_m") < 0.01, "{}", r.report);
 }
@@ -190,7 +173,7 @@ fn step_force_of_30_n_from_half_a_second_does_not_topple_it() {
 #[test]
 fn sine_and_gaussian_forces_do_not_diverge_over_60_s() {
     for file in ["sine_20n_2hz.toml", "gaussian_10n.toml"] {
-        let r = run(file, 60.0, &[]);
+        let r = sim_scenario(file, 60.0, &[]);
         let rep = &r.report;
         assert!(!r.bool("fell"), "{file}: {rep}");
         assert!((r.f64("sim_time_s") - 60.0).abs() < 0.01, "{file}: {rep}");
@@ -202,7 +185,7 @@ fn sine_and_gaussian_forces_do_not_diverge_over_60_s() {
 
 #[test]
 fn lifting_one_foot_for_half_a_second_does_not_fall_and_recovers_1_s_after_touchdown() {
-    let r = run("lift_left_foot.toml", 5.0, &[]);
+    let r = sim_scenario("lift_left_foot.toml", 5.0, &[]);
     let rep = &r.report;
     assert!(!r.bool("fell"), "{rep}");
     assert_eq!(r.f64("lift_offs"), 1.0, "{rep}");

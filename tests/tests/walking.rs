@@ -3,25 +3,8 @@
 //! commands that `keel sim` publishes on the command service (re-sent every 0.25 s of simulated
 //! time, as a teleop would), checked from `keel sim --json` against plant truth.
 
-use keel_tests::{SimRun, keel, keel_sim, scenario, sim_lock, unique_instance};
+use keel_tests::{SimRun, keel, sim_lock, sim_scenario, unique_instance};
 use std::time::{Duration, Instant};
-
-fn run(file: &str, duration_s: f64) -> SimRun {
-    let path = scenario(file);
-    let d = duration_s.to_string();
-    keel_sim(
-        file,
-        &[
-            "--lockstep",
-            "--bus",
-            "shm",
-            "--duration",
-            &d,
-            "--scenario",
-            path.to_str().unwrap(),
-        ],
-    )
-}
 
 fn final_com(r: &SimRun) -> [f64; 2] {
     let c = &r.report["final_com_m"];
@@ -49,7 +32,7 @@ fn walks_10_m_straight_at_the_walk_gaits_speed() {
     // 0.375 m/s from 1 s to 28 s: the acceleration limit delays the start and the stop alike,
     // so the commanded distance is 0.375 · 27 = 10.125 m.
     let file = "walk_10m.toml";
-    let r = run(file, 32.0);
+    let r = sim_scenario(file, 32.0, &[]);
     walked_safely(&r, file);
     stands_at_the_end(&r, file);
     let [x, y] = final_com(&r);
@@ -82,7 +65,7 @@ fn starts_stops_speeds_up_slows_down_and_walks_backwards_and_sideways() {
         ("walk_sideways.toml", 9.0, [0.0, 0.45], 0.15),
     ];
     for (file, duration, expected, tolerance) in cases {
-        let r = run(file, duration);
+        let r = sim_scenario(file, duration, &[]);
         walked_safely(&r, file);
         stands_at_the_end(&r, file);
         let c = final_com(&r);
@@ -101,7 +84,7 @@ fn a_teleop_that_goes_quiet_stops_the_robot() {
     // 0.3 m/s for 3 s, then nothing: after the 0.5 s timeout the target is zero; the robot
     // decelerates, closes its feet and stands.
     let file = "walk_teleop_timeout.toml";
-    let r = run(file, 7.0);
+    let r = sim_scenario(file, 7.0, &[]);
     walked_safely(&r, file);
     stands_at_the_end(&r, file);
     let [x, _] = final_com(&r);
@@ -112,7 +95,7 @@ fn a_teleop_that_goes_quiet_stops_the_robot() {
 #[test]
 fn pushes_while_walking_are_absorbed_by_the_next_steps() {
     for file in ["walk_push_side.toml", "walk_push_behind.toml"] {
-        let r = run(file, 15.0);
+        let r = sim_scenario(file, 15.0, &[]);
         walked_safely(&r, file);
         stands_at_the_end(&r, file);
         // Walking went on: 0.3 m/s for 11 s.
@@ -125,7 +108,7 @@ fn pushes_while_walking_are_absorbed_by_the_next_steps() {
 #[test]
 fn gait_changes_while_walking_keep_the_speed_and_the_balance() {
     let file = "walk_gait_change.toml";
-    let r = run(file, 20.0);
+    let r = sim_scenario(file, 20.0, &[]);
     walked_safely(&r, file);
     stands_at_the_end(&r, file);
     let [x, _] = final_com(&r);

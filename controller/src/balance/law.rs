@@ -53,6 +53,14 @@ impl Model {
         };
         [0, 1].map(|i| p_ref[i] - kc * e[i] - kv * ed[i] + smc[i])
     }
+
+    /// How two feet share the weight for a desired CoP `p`: the point on the ankle segment the
+    /// share puts the CoP at, and each foot's load, N. allocates: no.
+    fn share_weight(&self, p: [f64; 2], feet_w: &[[f64; 2]; 2]) -> ([f64; 2], [f64; 2]) {
+        let t = load_split(p, feet_w[0], feet_w[1]);
+        let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
+        (split, [t * self.weight_n, (1.0 - t) * self.weight_n])
+    }
 }
 
 impl BalanceController {
@@ -80,9 +88,7 @@ impl BalanceController {
                 let to = feet_w[stance as usize];
                 let s = ((now - started_s) / duration_s).clamp(0.0, 1.0);
                 let p = [0, 1].map(|i| from_m[i] + (to[i] - from_m[i]) * s);
-                let t = load_split(p, feet_w[0], feet_w[1]);
-                let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
-                let loads = [t * m.weight_n, (1.0 - t) * m.weight_n];
+                let (split, loads) = m.share_weight(p, feet_w);
                 (to, p, split, m.reach, loads)
             }
             Support::Double | Support::Shift { .. } => {
@@ -116,9 +122,7 @@ impl BalanceController {
                     }
                 }
                 let p = m.balance_zmp(c, v, c_ref, v_ref, p_ref);
-                let t = load_split(p, feet_w[0], feet_w[1]);
-                let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
-                let loads = [t * m.weight_n, (1.0 - t) * m.weight_n];
+                let (split, loads) = m.share_weight(p, feet_w);
                 (rest, p, split, m.reach, loads)
             }
             Support::Swing(s) => {

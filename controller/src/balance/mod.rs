@@ -176,6 +176,8 @@ struct Model {
     reach: [f64; 4],
     legs: [LegJoints; 2],
     joint_count: usize,
+    /// The gaits of `params.walking`, as the tick reads them.
+    gaits: crate::walk::GaitTable,
 }
 
 impl Model {
@@ -291,6 +293,7 @@ impl BalanceController {
             .map_err(BalanceError::Observer)?;
         let robust = SlidingMode::new(&params.robust, lipm.omega_per_s, g.mass_kg)
             .map_err(BalanceError::Robust)?;
+        let gaits = crate::walk::GaitTable::new(&params.walking);
         Ok(Self {
             model: Model {
                 params: params.clone(),
@@ -305,6 +308,7 @@ impl BalanceController {
                 reach,
                 legs,
                 joint_count: robot.joints.len(),
+                gaits,
             },
             filter: VelocityFilter::new(params.velocity_cutoff_hz).map_err(|e| ConfigError {
                 origin: robot.origin.clone(),
@@ -323,7 +327,7 @@ impl BalanceController {
             lift_done: false,
             commanded_share: None,
             mpc_state: MpcState::default(),
-            walk: walking::WalkState::new(&params.walking),
+            walk: walking::WalkState::new(&params.walking, &gaits),
             last_p_des: [0.0; 2],
         })
     }
@@ -547,7 +551,7 @@ impl BalanceController {
         telemetry::WalkTelemetry {
             walking: self.walk.active,
             command: f.applied,
-            gait: self.walk.gaits.name(self.walk.gait_index),
+            gait: self.model.gaits.name(self.walk.gait_index),
             command_age_s: f.age_s(self.time_s),
             command_clamped: f.clamped,
             commands_clamped: f.clamped_count,

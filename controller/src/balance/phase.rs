@@ -223,7 +223,7 @@ impl BalanceController {
                     self.steps_taken += 1;
                 }
                 if s.walk {
-                    return self.walk_touchdown(s.leg, now);
+                    return self.walk_touchdown(s.leg, now, est.com_vel_m_s);
                 }
                 Support::Double
             }

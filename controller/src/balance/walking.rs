@@ -28,16 +28,14 @@ const MIN_LEARN_SPEED_M_S: f64 = 0.05;
 #[derive(Debug, Clone, Copy)]
 pub(super) struct WalkState {
     pub filter: CommandFilter,
-    pub gaits: GaitTable,
     /// Stepping on command.
     pub active: bool,
     /// The gait whose numbers the steps are blending towards.
     pub gait_index: usize,
     /// The numbers the blend started from.
     pub from: GaitNumbers,
-    /// Steps into the blend (`transition_steps`: done).
+    /// Steps into the blend (`walking.transition_steps`: done).
     pub blend_step: u32,
-    pub transition_steps: u32,
     /// Per-axis factor on the velocity the steps plan with: what the step model misses (the
     /// CoP's path in double support, the touchdown lag), learnt from the measured strides.
     pub scale: [f64; 2],
@@ -48,17 +46,14 @@ pub(super) struct WalkState {
 }
 
 impl WalkState {
-    pub fn new(p: &crate::walk::WalkParams) -> Self {
-        let gaits = GaitTable::new(p);
+    pub fn new(p: &crate::walk::WalkParams, gaits: &GaitTable) -> Self {
         let g = gaits.default_index();
         Self {
             filter: CommandFilter::new(p.command_timeout_s, g),
-            gaits,
             active: false,
             gait_index: g,
             from: gaits.get(g),
             blend_step: p.transition_steps,
-            transition_steps: p.transition_steps,
             scale: [1.0; 2],
             last_step: None,
             last_touchdown_s: None,
@@ -93,32 +88,28 @@ impl WalkState {
         self.last_step = Some((d, t_s));
     }
 
-    /// The step parameters in use.
-    pub fn numbers(&self) -> GaitNumbers {
-        let n = self.transition_steps.max(1);
+    /// The step parameters in use, blending over `transition_steps` steps.
+    pub fn numbers(&self, gaits: &GaitTable, transition_steps: u32) -> GaitNumbers {
+        let n = transition_steps.max(1);
         self.from.blend(
-            &self.gaits.get(self.gait_index),
+            &gaits.get(self.gait_index),
             self.blend_step.min(n) as f64 / n as f64,
         )
     }
 
     /// Moves the blend on one step (at a touchdown), starting a new blend if the commanded gait
     /// changed; standing, a new gait applies at once.
-    fn advance_gait(&mut self) {
+    fn advance_gait(&mut self, gaits: &GaitTable, transition_steps: u32) {
         let want = self.filter.gait;
         if want != self.gait_index {
             self.from = if self.active {
-                self.numbers()
+                self.numbers(gaits, transition_steps)
             } else {
-                self.gaits.get(want)
+                gaits.get(want)
             };
             self.gait_index = want;
-            self.blend_step = if self.active {
-                1
-            } else {
-                self.transition_steps
-            };
-        } else if self.blend_step < self.transition_steps {
+            self.blend_step = if self.active { 1 } else { transition_steps };
+        } else if self.blend_step < transition_steps {
             self.blend_step += 1;
         }
     }
@@ -128,17 +119,28 @@ impl BalanceController {
     /// Takes a velocity command (the newest of the command service); a repeat of the one held
     /// changes nothing. allocates: no, blocks: no.
     pub fn offer_command(&mut self, cmd: &VelocityCommand) {
-        let gaits = self.walk.gaits;
-        self.walk.filter.offer(cmd, self.time_s, &gaits);
+        self.walk.filter.offer(cmd, self.time_s, &self.model.gaits);
     }
 
     /// Advances the command filter by one tick. allocates: no.
     pub(super) fn advance_command(&mut self, dt_s: f64) {
-        let gaits = self.walk.gaits;
-        self.walk.filter.advance(self.time_s, dt_s, &gaits);
+        self.walk
+            .filter
+            .advance(self.time_s, dt_s, &self.model.gaits);
         if !self.walk.active {
-            self.walk.advance_gait();
+            self.advance_gait();
         }
+    }
+
+    /// The step parameters in use. allocates: no.
+    pub(super) fn gait(&self) -> GaitNumbers {
+        let steps = self.model.params.walking.transition_steps;
+        self.walk.numbers(&self.model.gaits, steps)
+    }
+
+    fn advance_gait(&mut self) {
+        let steps = self.model.params.walking.transition_steps;
+        self.walk.advance_gait(&self.model.gaits, steps);
     }
 
     /// The first stance foot if a walk should start now: the right one when the command goes
@@ -146,10 +148,10 @@ impl BalanceController {
     pub(super) fn walk_start(&self) -> Option<Leg> {
         let p = &self.model.params.walking;
         let f = &self.walk.filter;
-        if !p.enabled || self.walk.active || !f.wants_motion(self.time_s, &self.walk.gaits) {
+        if !p.enabled || self.walk.active || !f.wants_motion(self.time_s, &self.model.gaits) {
             return None;
         }
-        let target = f.target(self.time_s, &self.walk.gaits);
+        let target = f.target(self.time_s, &self.model.gaits);
         Some(if target[1] > 0.0 {
             Leg::Right
         } else {
@@ -160,7 +162,7 @@ impl BalanceController {
     /// The planned capture-point offset from `stance`'s ankle at the start of its single
     /// support, for the velocity now. allocates: no.
     fn walk_offset(&self, stance: Leg) -> [f64; 2] {
-        let g = self.walk.numbers();
+        let g = self.gait();
         let v = self.walk.planned_velocity();
         let side = stance.side();
         steady_offset(
@@ -181,7 +183,7 @@ impl BalanceController {
 
     /// A walking step of `leg` starting now. allocates: no.
     pub(super) fn walk_swing(&self, leg: Leg, now: f64, q: &[f64]) -> Swing {
-        let g = self.walk.numbers();
+        let g = self.gait();
         Swing {
             leg,
             lift: false,
@@ -203,15 +205,13 @@ impl BalanceController {
     pub(super) fn walk_foothold(&self, s: &Swing, est: &Estimate, cop: &CopCommand) -> [f64; 2] {
         let m = &self.model;
         let sp = &m.params.stepping;
-        let g = self.walk.numbers();
+        let g = self.gait();
         let now = self.time_s;
         let t_rem = (s.duration_s - (now - s.started_s)).max(0.0) + sp.landing_delay_s;
         let (xi, p, f, w) = (est.capture_point_m, cop.p_des_m, est.force_n, m.omega_per_s);
         let xi_td = stepping::predict_capture_point(xi, p, f, w, m.mass_kg, t_rem);
         // The next single support stands on the landing foot.
-        let v = self.walk.planned_velocity();
-        let side = s.leg.side();
-        let o_next = steady_offset(nominal_step(side, v, &g), nominal_step(-side, v, &g), &g, w);
+        let o_next = self.walk_offset(s.leg);
         let target = foothold_for(xi_td, p, o_next, &g, w);
         let c_td = stepping::predict_com(est.com_m, est.com_vel_m_s, p, f, w, m.mass_kg, t_rem);
         let hip = m.estimator.legs().hip(s.leg);
@@ -219,19 +219,18 @@ impl BalanceController {
             target,
             [c_td[0] + hip.x, c_td[1] + hip.y],
             self.feet_w[other(s.leg) as usize],
-            side,
+            s.leg.side(),
             sp.max_reach_m,
             sp.min_foot_separation_m,
         )
     }
 
     /// The phase after walking step `leg` touched down: the double support towards the next
-    /// step, or (a zero command, slow, feet side by side) standing. allocates: no.
-    pub(super) fn walk_touchdown(&mut self, leg: Leg, now: f64) -> Support {
+    /// step, or (a zero command, slow, feet side by side) standing; `v` is this tick's CoM
+    /// velocity estimate, m/s. allocates: no.
+    pub(super) fn walk_touchdown(&mut self, leg: Leg, now: f64, v: [f64; 2]) -> Support {
         let stop_speed = self.model.params.walking.stop_speed_m_s;
-        let gaits = self.walk.gaits;
-        let still = !self.walk.filter.wants_motion(now, &gaits);
-        let v = self.mpc_state.com_vel_m_s;
+        let still = !self.walk.filter.wants_motion(now, &self.model.gaits);
         let aligned = (self.feet_w[0][0] - self.feet_w[1][0]).abs() < FEET_ALIGNED_M;
         let (i, st) = (leg as usize, other(leg) as usize);
         let d = [
@@ -242,7 +241,7 @@ impl BalanceController {
             self.walk.learn(d, now - t0);
         }
         self.walk.last_touchdown_s = Some(now);
-        self.walk.advance_gait();
+        self.advance_gait();
         if !self.model.params.walking.enabled || (still && v[0].abs() < stop_speed && aligned) {
             self.walk.active = false;
             self.walk.last_step = None;
@@ -253,7 +252,7 @@ impl BalanceController {
             stance: leg,
             from_m: self.last_p_des,
             started_s: now,
-            duration_s: self.walk.numbers().double_s(),
+            duration_s: self.gait().double_s(),
         }
     }
 
@@ -261,7 +260,7 @@ impl BalanceController {
     /// one after it), and how many. allocates: no.
     pub(super) fn planned_footsteps(&self) -> ([[f64; 3]; 2], u32) {
         let mut out = [[0.0; 3]; 2];
-        let g = self.walk.numbers();
+        let g = self.gait();
         let v = self.walk.planned_velocity();
         // The foot landing next (on `leg`'s side), then the other one after it.
         let (first, leg) = match self.support {

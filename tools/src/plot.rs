@@ -37,7 +37,7 @@ struct Data {
 }
 
 fn read(path: &Path) -> anyhow::Result<Data> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = std::fs::read(path)?;
     let mut d = Data::default();
     if let Some(summary) = mcap::Summary::read(&bytes)? {
         for idx in &summary.attachment_indexes {
@@ -495,7 +495,7 @@ fn latency(d: &Data, out: &Path) -> Res {
 
 /// Runs `keel plot`.
 pub fn run(a: &PlotArgs) -> anyhow::Result<()> {
-    let d = read(&a.input)?;
+    let d = read(&a.input).with_context(|| format!("reading {}", a.input.display()))?;
     let robot = match &d.robot_toml {
         Some(t) => keel_robot::RobotConfig::from_toml(t, "<robot.toml in the recording>")?,
         None => keel_robot::RobotConfig::reference(),

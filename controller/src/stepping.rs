@@ -128,8 +128,8 @@ pub fn predict_com(
 /// Where the swing ankle should land (world x, y, m): the predicted capture point `xi_td_m`,
 /// pulled into the disc of radius `max_reach_m` around the swing hip's ground projection
 /// `hip_td_m` at touchdown, and kept at least `min_separation_m` to the swing leg's side
-/// (`side` +1 left, −1 right) of the stance ankle `stance_m` (world y; the pelvis heading is
-/// the world's x). allocates: no, blocks: no.
+/// (`side` +1 left, −1 right) of the stance ankle `stance_m`, sideways to the heading
+/// `heading_rad` (the feet never cross). allocates: no, blocks: no.
 pub fn foothold(
     xi_td_m: [f64; 2],
     hip_td_m: [f64; 2],
@@ -137,6 +137,7 @@ pub fn foothold(
     side: f64,
     max_reach_m: f64,
     min_separation_m: f64,
+    heading_rad: f64,
 ) -> [f64; 2] {
     let mut t = xi_td_m;
     let d = [t[0] - hip_td_m[0], t[1] - hip_td_m[1]];
@@ -147,8 +148,13 @@ pub fn foothold(
             hip_td_m[1] + d[1] * max_reach_m / r,
         ];
     }
-    if side * (t[1] - stance_m[1]) < min_separation_m {
-        t[1] = stance_m[1] + side * min_separation_m;
+    // The target's offset from the stance ankle along the heading (a) and sideways (b).
+    let (sn, cs) = heading_rad.sin_cos();
+    let d = [t[0] - stance_m[0], t[1] - stance_m[1]];
+    let (a, b) = (cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1]);
+    if side * b < min_separation_m {
+        let b = side * min_separation_m;
+        t = [stance_m[0] + cs * a - sn * b, stance_m[1] + sn * a + cs * b];
     }
     t
 }
@@ -235,19 +241,30 @@ mod tests {
     #[test]
     fn foothold_is_the_capture_point_when_reachable_and_clamped_otherwise() {
         let stance = [0.0, -0.1];
-        let t = foothold([0.15, 0.1], [0.1, 0.1], stance, 1.0, 0.22, 0.14);
+        let t = foothold([0.15, 0.1], [0.1, 0.1], stance, 1.0, 0.22, 0.14, 0.0);
         assert_eq!(t, [0.15, 0.1]);
         // Too far ahead: on the reach circle, in the same direction.
-        let t = foothold([0.6, 0.1], [0.1, 0.1], stance, 1.0, 0.22, 0.14);
+        let t = foothold([0.6, 0.1], [0.1, 0.1], stance, 1.0, 0.22, 0.14, 0.0);
         assert!(
             (t[0] - 0.32).abs() < 1e-12 && (t[1] - 0.1).abs() < 1e-12,
             "{t:?}"
         );
         // Crossing over the stance foot is refused: kept 14 cm to the left of it.
-        let t = foothold([0.1, -0.12], [0.1, 0.1], stance, 1.0, 0.5, 0.14);
+        let t = foothold([0.1, -0.12], [0.1, 0.1], stance, 1.0, 0.5, 0.14, 0.0);
         assert!((t[1] - 0.04).abs() < 1e-12, "{t:?}");
-        let t = foothold([0.1, 0.12], [0.1, -0.1], [0.0, 0.1], -1.0, 0.5, 0.14);
+        let t = foothold([0.1, 0.12], [0.1, -0.1], [0.0, 0.1], -1.0, 0.5, 0.14, 0.0);
         assert!((t[1] + 0.04).abs() < 1e-12, "{t:?}");
+        // Heading along +y (turned a quarter left): "left of the stance foot" is −x. A target
+        // 5 cm to the stance foot's left keeps its forward part and moves out to 14 cm.
+        let h = std::f64::consts::FRAC_PI_2;
+        let t = foothold([-0.05, 0.2], [0.0, 0.2], [0.0, 0.0], 1.0, 0.5, 0.14, h);
+        assert!(
+            (t[0] + 0.14).abs() < 1e-12 && (t[1] - 0.2).abs() < 1e-12,
+            "{t:?}"
+        );
+        // Far enough to the left along that heading: unchanged.
+        let t = foothold([-0.2, 0.1], [-0.1, 0.1], [0.0, 0.0], 1.0, 0.5, 0.14, h);
+        assert!((t[0] + 0.2).abs() < 1e-12 && (t[1] - 0.1).abs() < 1e-12);
     }
 
     #[test]

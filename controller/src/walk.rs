@@ -47,16 +47,38 @@ pub struct Gait {
     /// `step_width_m`, and it may not come closer than `stepping.min_foot_separation_m`: at
     /// most `(step_width_m − min_foot_separation_m)·step_frequency_hz`.
     pub max_sideways_m_s: f64,
-    /// Largest yaw rate, rad/s. Turning is not implemented yet: it must be 0, and a commanded
-    /// yaw rate is clamped to it (and counted as clamped).
+    /// Largest yaw rate, rad/s. A stance hip turns the pelvis over its foot by about
+    /// `yaw rate × (period + double support)` while it stands, half each side of straight,
+    /// within the hip-yaw joint's limits: at most 0.6 rad per step (`yaw rate / step
+    /// frequency`), and at most 1 rad/s. Default 0 (a gait listed without it does not turn).
     #[serde(default)]
     pub max_yaw_rate_rad_s: f64,
     /// Largest change of the commanded velocity, m/s².
     pub max_acceleration_m_s2: f64,
+    /// Largest change of the commanded yaw rate, rad/s². Default 1.
+    #[serde(default = "default_yaw_acceleration")]
+    pub max_yaw_acceleration_rad_s2: f64,
 }
 
+fn default_yaw_acceleration() -> f64 {
+    1.0
+}
+
+/// Most a gait may turn per step, rad.
+pub const MAX_TURN_PER_STEP_RAD: f64 = 0.6;
+
 impl Gait {
-    fn new(name: &str, hz: f64, ds: f64, height: f64, fwd: f64, back: f64, side: f64) -> Self {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        name: &str,
+        hz: f64,
+        ds: f64,
+        height: f64,
+        fwd: f64,
+        back: f64,
+        side: f64,
+        yaw: f64,
+    ) -> Self {
         Self {
             name: name.into(),
             step_frequency_hz: hz,
@@ -66,8 +88,9 @@ impl Gait {
             max_forward_m_s: fwd,
             max_backward_m_s: back,
             max_sideways_m_s: side,
-            max_yaw_rate_rad_s: 0.0,
+            max_yaw_rate_rad_s: yaw,
             max_acceleration_m_s2: 0.5,
+            max_yaw_acceleration_rad_s2: default_yaw_acceleration(),
         }
     }
 
@@ -111,9 +134,9 @@ impl Default for WalkParams {
             stop_speed_m_s: 0.05,
             dcm_gain_per_s: 3.0,
             gaits: vec![
-                Gait::new("slow", 1.0, 0.25, 0.05, 0.2, 0.1, 0.05),
-                Gait::new("walk", 1.25, 0.2, 0.10, 0.375, 0.15, 0.075),
-                Gait::new("fast", 1.5, 0.2, 0.08, 0.45, 0.15, 0.09),
+                Gait::new("slow", 1.0, 0.25, 0.05, 0.2, 0.1, 0.05, 0.3),
+                Gait::new("walk", 1.25, 0.2, 0.10, 0.375, 0.15, 0.075, 0.4),
+                Gait::new("fast", 1.5, 0.2, 0.08, 0.45, 0.15, 0.09, 0.4),
             ],
         }
     }
@@ -167,10 +190,11 @@ impl WalkParams {
                 "max_yaw_rate_rad_s",
                 g.max_yaw_rate_rad_s,
                 0.0,
-                0.0,
-                "rad/s (turning is not implemented yet)",
+                (MAX_TURN_PER_STEP_RAD * g.step_frequency_hz).min(1.0),
+                "rad/s (at most 0.6 rad per step and 1 rad/s: the stance hip turns the pelvis)",
             )?;
             gf.positive("max_acceleration_m_s2", g.max_acceleration_m_s2)?;
+            gf.positive("max_yaw_acceleration_rad_s2", g.max_yaw_acceleration_rad_s2)?;
         }
         if self.gait_index(&self.default_gait).is_none() {
             return Err(f.error(
@@ -207,8 +231,9 @@ pub struct GaitNumbers {
     pub step_height_m: f64,
     /// m.
     pub step_width_m: f64,
-    /// Limits: forward, backward, sideways (m/s), yaw rate (rad/s), acceleration (m/s²).
-    pub limits: [f64; 5],
+    /// Limits: forward, backward, sideways (m/s), yaw rate (rad/s), acceleration (m/s²), yaw
+    /// acceleration (rad/s²).
+    pub limits: [f64; 6],
 }
 
 impl GaitNumbers {
@@ -258,6 +283,7 @@ impl GaitTable {
                     g.max_sideways_m_s,
                     g.max_yaw_rate_rad_s,
                     g.max_acceleration_m_s2,
+                    g.max_yaw_acceleration_rad_s2,
                 ],
             };
         }
@@ -360,7 +386,8 @@ impl CommandFilter {
         let k = if n > max { max / n } else { 1.0 };
         self.applied[0] += d[0] * k;
         self.applied[1] += d[1] * k;
-        self.applied[2] = target[2];
+        let max_yaw = gaits.get(self.gait).limits[5] * dt_s;
+        self.applied[2] += (target[2] - self.applied[2]).clamp(-max_yaw, max_yaw);
         self.applied
     }
 
@@ -371,8 +398,8 @@ impl CommandFilter {
     }
 }
 
-/// `cmd` within limits `[fwd, back, side, yaw, _]`; non-finite values count as zero.
-fn clamp_command(cmd: &VelocityCommand, l: &[f64; 5]) -> [f64; 3] {
+/// `cmd` within limits `[fwd, back, side, yaw, ..]`; non-finite values count as zero.
+fn clamp_command(cmd: &VelocityCommand, l: &[f64; 6]) -> [f64; 3] {
     let f = |v: f64| if v.is_finite() { v } else { 0.0 };
     [
         f(cmd.vx_m_s).clamp(-l[1], l[0]),
@@ -564,11 +591,22 @@ mod tests {
         // Past the timeout the target is zero.
         assert_eq!(f.target(0.2 + p.command_timeout_s + 1e-3, &t), [0.0; 3]);
         assert!(f.target(0.2 + p.command_timeout_s - 1e-3, &t)[0] > 0.0);
-        // A yaw rate is clamped to the gait's zero and counted.
+        // A yaw rate beyond the slow gait's 0.3 rad/s is clamped and counted.
         let mut c = cmd(3, 0.1, "");
-        c.yaw_rate_rad_s = 0.3;
+        c.yaw_rate_rad_s = 0.5;
         f.offer(&c, 0.3, &t);
         assert!(f.clamped && f.gait == 0, "an empty gait keeps the gait");
+        assert_eq!(f.target(0.3, &t)[2], 0.3);
+        // The yaw rate follows at 1 rad/s²: 0.1 rad/s after 0.1 s.
+        let before = f.applied[2];
+        for k in 1..=100 {
+            f.advance(0.3 + k as f64 * 1e-3, 1e-3, &t);
+        }
+        assert!(
+            (f.applied[2] - before - 0.1).abs() < 1e-9,
+            "{:?}",
+            f.applied
+        );
         let mut c = cmd(4, f64::NAN, "walk");
         c.vy_m_s = 0.05;
         f.offer(&c, 0.4, &t);

@@ -187,3 +187,56 @@ fn keel_teleop_drives_a_running_simulation_and_keel_state_shows_it() {
         "the stop was taken: {report}"
     );
 }
+
+/// A closed walk on a curve: back within 0.3 m of the start, facing `final_yaw` (±0.4 rad),
+/// having walked `path_m` (±10 %) and been at least `farthest_m` from the start; the
+/// controller's heading estimate agrees with the plant's heading within 0.05 rad.
+fn closes_the_loop(file: &str, duration_s: f64, path_m: f64, farthest_m: f64, final_yaw: f64) {
+    let r = sim_scenario(file, duration_s, &[]);
+    walked_safely(&r, file);
+    stands_at_the_end(&r, file);
+    let [x, y] = final_com(&r);
+    assert!(
+        x.hypot(y) < 0.3,
+        "{file}: ended {:.3} m from the start: {}",
+        x.hypot(y),
+        r.report
+    );
+    let d = r.f64("distance_m");
+    assert!(
+        (d - path_m).abs() < 0.1 * path_m,
+        "{file}: walked {d} m: {}",
+        r.report
+    );
+    let far = r.f64("farthest_from_start_m");
+    assert!(
+        far > farthest_m,
+        "{file}: at most {far} m away: {}",
+        r.report
+    );
+    let yaw = r.f64("final_yaw_rad");
+    assert!(
+        (yaw - final_yaw).abs() < 0.4,
+        "{file}: heading {yaw}: {}",
+        r.report
+    );
+    let est = r.f64("heading_estimate_rad");
+    assert!(
+        (est - yaw).abs() < 0.05,
+        "{file}: heading estimate {est} against {yaw}: {}",
+        r.report
+    );
+}
+
+#[test]
+fn walks_a_circle_of_1_m_radius_back_to_the_start() {
+    // One turn: 2π m of path, 2 m across, a whole turn of heading.
+    let turn = 2.0 * std::f64::consts::PI;
+    closes_the_loop("walk_circle.toml", 26.0, turn, 1.8, turn);
+}
+
+#[test]
+fn walks_a_figure_eight_back_to_the_start_facing_as_it_started() {
+    let turn = 2.0 * std::f64::consts::PI;
+    closes_the_loop("walk_figure_eight.toml", 47.0, 2.0 * turn, 1.8, 0.0);
+}

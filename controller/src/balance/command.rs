@@ -1,5 +1,5 @@
-//! Stage 6 of the tick: the joint commands. A swing leg follows its targets by the swing gains
-//! (hip yaw at zero). A stance leg holds its posture by the stance gains, except that its knee's
+//! Stage 6 of the tick: the joint commands. A swing leg follows its targets by the swing gains.
+//! A stance leg holds its posture by the stance gains, except that its knee's
 //! feed-forward carries the leg's share of the weight (the torque that balances the ground force
 //! through the CoP the ankles put there, less what the knee's PD adds at the measured state) and
 //! its ankles are pure torque: the ankle torques that place the CoP at the commanded offset
@@ -25,6 +25,8 @@ pub struct Inputs<'a> {
     pub cop: &'a CopCommand,
     /// The swing leg and its joint targets, if a foot is in the air.
     pub swing: Option<(Leg, LegAngles)>,
+    /// The rate the heading reference turns at, rad/s (the stance hip yaws turn at minus it).
+    pub heading_rate_rad_s: f64,
     /// Measured joint positions, rad, by joint index.
     pub q: &'a [f64],
     /// Measured joint velocities, rad/s, by joint index.
@@ -41,17 +43,13 @@ pub fn write(m: &Model, i: &Inputs, out: &mut [JointCommand]) {
     }
 }
 
-/// A swing leg: PD to its targets by the swing gains, hip yaw at zero.
+/// A swing leg: PD to its targets by the swing gains.
 fn swing_leg(m: &Model, leg: Leg, targets: &LegAngles, out: &mut [JointCommand]) {
     let lj = &m.legs[leg as usize];
     for kind in JointKind::CHAIN {
         let k = kind as usize;
         let gains = m.params.stepping.swing_gains.of(kind);
-        let target = if kind == JointKind::HipYaw {
-            0.0
-        } else {
-            targets[k]
-        };
+        let target = targets[k];
         out[lj.index[k]] = JointCommand {
             position_rad: target.clamp(lj.min_rad[k], lj.max_rad[k]),
             velocity_rad_s: 0.0,
@@ -99,12 +97,13 @@ fn stance_leg(m: &Model, leg: Leg, i: &Inputs, out: &mut [JointCommand]) {
                 }
             }
             Some(g) => JointCommand {
-                position_rad: hold(if kind == JointKind::HipYaw {
-                    0.0
+                position_rad: hold(target[k]),
+                // Hip yaw q = φ_foot − ψ: turning the pelvis at ψ̇_d turns the hip at −ψ̇_d.
+                velocity_rad_s: if kind == JointKind::HipYaw {
+                    -i.heading_rate_rad_s
                 } else {
-                    target[k]
-                }),
-                velocity_rad_s: 0.0,
+                    0.0
+                },
                 kp_nm_per_rad: g.kp_nm_per_rad,
                 kd_nm_s_per_rad: g.kd_nm_s_per_rad,
                 torque_ff_nm: 0.0,
@@ -157,6 +156,7 @@ mod tests {
             stance: &stance,
             cop: &c,
             swing: None,
+            heading_rate_rad_s: 0.2,
             q: &q,
             qd: &qd,
         };
@@ -171,8 +171,10 @@ mod tests {
             let roll = out[robot.joint_index(leg, JointKind::HipRoll)];
             assert_eq!(roll.kp_nm_per_rad, 250.0);
             assert_eq!(roll.position_rad, 0.1);
+            // Hip yaw to the posture's target, turning with the heading reference.
             let yaw = out[robot.joint_index(leg, JointKind::HipYaw)];
-            assert_eq!(yaw.position_rad, 0.0, "hip yaw held at zero");
+            assert_eq!(yaw.position_rad, 0.1);
+            assert_eq!(yaw.velocity_rad_s, -0.2);
         }
     }
 
@@ -190,6 +192,7 @@ mod tests {
             stance: &stance,
             cop: &c,
             swing: Some((Leg::Right, targets)),
+            heading_rate_rad_s: 0.0,
             q: &q,
             qd: &qd,
         };

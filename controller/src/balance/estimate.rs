@@ -11,21 +11,26 @@ use crate::lipm::capture_point;
 use keel_robot::{JointKind, Leg};
 use nalgebra::{Matrix3, Vector3};
 
-/// What one tick estimated from the joints: FK levelled by the sole normals.
+/// What one tick estimated from the joints: FK levelled by the sole normals and turned by the
+/// estimated heading, so every vector has the world's axes (origin at the CoM).
 #[derive(Debug, Clone, Copy)]
 pub struct Kinematics {
-    /// Ankle relative to the CoM, levelled pelvis frame, m.
+    /// Ankle relative to the CoM, world axes, m.
     pub ankle: [Vector3<f64>; 2],
-    /// Knee joint relative to the CoM, levelled pelvis frame, m.
+    /// Knee joint relative to the CoM, world axes, m.
     pub knee: [Vector3<f64>; 2],
-    /// Unit knee axis, levelled pelvis frame.
+    /// Unit knee axis, world axes.
     pub knee_axis: [Vector3<f64>; 2],
-    /// Sole point relative to the CoM, levelled pelvis frame, m.
+    /// Sole point relative to the CoM, world axes, m.
     pub sole: [Vector3<f64>; 2],
-    /// Foot yaw relative to the pelvis heading, rad.
+    /// Foot heading in the world, rad.
     pub yaw: [f64; 2],
-    /// Levelling rotation (pelvis → gravity-aligned).
+    /// Pelvis → world axes: the heading's turn after the levelling, `Rz(ψ̂)·tilt`.
     pub level: Matrix3<f64>,
+    /// Levelling rotation alone (pelvis → gravity-aligned, pelvis heading).
+    pub tilt: Matrix3<f64>,
+    /// Estimated pelvis heading ψ̂ in the world, rad (not wrapped).
+    pub heading_rad: f64,
 }
 
 /// The estimated state of the body, world frame (see the module documentation of
@@ -100,8 +105,23 @@ pub fn check_inputs(
     Ok(())
 }
 
-/// Leg FK levelled by the sole normals of the feet in `contact`. allocates: no.
+/// Leg FK levelled by the sole normals of the feet in `contact`, at heading 0 (before any
+/// odometry: the world's axes are the pelvis heading of the first tick). allocates: no.
+#[cfg(test)]
 pub fn kinematics(m: &Model, q: &[f64], contact: [bool; 2]) -> Kinematics {
+    world_kinematics(m, q, contact, None)
+}
+
+/// Leg FK levelled by the sole normals of the feet in `contact` and turned by the heading
+/// those feet give: a foot on the ground keeps its world heading `φ` (`feet_yaw_w`), and FK
+/// says how it is turned from the pelvis (`φ_rel`), so `ψ̂ = φ − φ_rel`, averaged over the feet
+/// in contact (heading 0 with `feet_yaw_w` `None`). allocates: no.
+pub fn world_kinematics(
+    m: &Model,
+    q: &[f64],
+    contact: [bool; 2],
+    feet_yaw_w: Option<&[f64; 2]>,
+) -> Kinematics {
     let legs = m.estimator.legs();
     let poses = Leg::BOTH.map(|leg| legs.forward(leg, &m.estimator.leg_angles(q, leg)));
     let mut normal = Vector3::zeros();
@@ -110,7 +130,22 @@ pub fn kinematics(m: &Model, q: &[f64], contact: [bool; 2]) -> Kinematics {
             normal += poses[leg as usize].foot_rotation * Vector3::z();
         }
     }
-    let level = level_rotation(&normal);
+    let tilt = level_rotation(&normal);
+    let yaw_rel = poses.map(|p| yaw_of(&(tilt * p.foot_rotation)));
+    let heading = match feet_yaw_w {
+        Some(phi) => {
+            let (mut sum, mut n) = (0.0, 0.0);
+            for i in 0..2 {
+                if contact[i] {
+                    sum += phi[i] - yaw_rel[i];
+                    n += 1.0;
+                }
+            }
+            if n > 0.0 { sum / n } else { 0.0 }
+        }
+        None => 0.0,
+    };
+    let level = rot_z(heading) * tilt;
     let knee_axis = Leg::BOTH.map(|leg| {
         let a = m.estimator.leg_angles(q, leg);
         level
@@ -123,8 +158,10 @@ pub fn kinematics(m: &Model, q: &[f64], contact: [bool; 2]) -> Kinematics {
         knee: poses.map(|p| level * p.knee_m),
         knee_axis,
         sole: poses.map(|p| level * p.sole_m),
-        yaw: poses.map(|p| yaw_of(&(level * p.foot_rotation))),
+        yaw: yaw_rel.map(|y| y + heading),
         level,
+        tilt,
+        heading_rad: heading,
     }
 }
 
@@ -253,8 +290,17 @@ impl BalanceController {
         }
         let (plus, minus) = (self.scratch[0], self.scratch[1]);
         let m = &self.model;
-        let a = com_world(&self.feet_w, &kinematics(m, &plus[..n], contact), contact);
-        let b = com_world(&self.feet_w, &kinematics(m, &minus[..n], contact), contact);
+        let yaw = self.odometry_started.then_some(&self.feet_yaw_w);
+        let a = com_world(
+            &self.feet_w,
+            &world_kinematics(m, &plus[..n], contact, yaw),
+            contact,
+        );
+        let b = com_world(
+            &self.feet_w,
+            &world_kinematics(m, &minus[..n], contact, yaw),
+            contact,
+        );
         Ok([(a[0] - b[0]) / (2.0 * H_S), (a[1] - b[1]) / (2.0 * H_S)])
     }
 }
@@ -272,7 +318,7 @@ mod tests {
         let n = q.len();
         let contact = [true, true];
         let kin = kinematics(&ctrl.model, &q, contact);
-        ctrl.feet_w = ctrl.odometry_feet(&kin);
+        ctrl.feet_w = ctrl.odometry_feet(&kin).0;
         let com = com_world(&ctrl.feet_w, &kin, contact);
         // No torque: the CoP is the load-weighted mean of the ankles, i.e. the CoM's
         // projection on the ankle segment.
@@ -294,12 +340,41 @@ mod tests {
     }
 
     #[test]
+    fn the_heading_comes_from_the_feet_on_the_ground_and_turns_every_vector() {
+        let (_, ctrl, plant) = reference_controller(&BalanceParams::default());
+        let (mut q, _) = plant.joint_state();
+        let m = &ctrl.model;
+        let contact = [true, true];
+        let straight = kinematics(m, &q, contact);
+        // Feet standing at world heading 0.5 rad, hips straight: the pelvis heads 0.5 rad.
+        let turned = world_kinematics(m, &q, contact, Some(&[0.5, 0.5]));
+        assert!((turned.heading_rad - 0.5).abs() < 1e-12);
+        for i in 0..2 {
+            let want = rot_z(0.5) * straight.ankle[i];
+            assert!((turned.ankle[i] - want).norm() < 1e-12, "{i}");
+            assert!((turned.knee_axis[i] - rot_z(0.5) * straight.knee_axis[i]).norm() < 1e-12);
+            assert!((turned.yaw[i] - straight.yaw[i] - 0.5).abs() < 1e-12);
+        }
+        // Both hips yawed by +0.1 (feet turned left of the pelvis) over feet that did not
+        // move: the pelvis has turned right, to 0.4 rad.
+        for leg in Leg::BOTH {
+            q[m.legs[leg as usize].index[JointKind::HipYaw as usize]] += 0.1;
+        }
+        let k = world_kinematics(m, &q, contact, Some(&[0.5, 0.5]));
+        assert!((k.heading_rad - 0.4).abs() < 1e-9, "{}", k.heading_rad);
+        assert!(k.yaw.iter().all(|y| (y - 0.5).abs() < 1e-9), "{:?}", k.yaw);
+        // With one foot in the air only the other one counts.
+        let k = world_kinematics(m, &q, [false, true], Some(&[9.0, 0.5]));
+        assert!((k.heading_rad - 0.4).abs() < 1e-9, "{}", k.heading_rad);
+    }
+
+    #[test]
     fn the_capture_point_leads_the_com_by_its_velocity_over_omega() {
         let (_, mut ctrl, plant) = reference_controller(&BalanceParams::default());
         let (q, qd) = plant.joint_state();
         let n = q.len();
         let kin = kinematics(&ctrl.model, &q, [true, true]);
-        ctrl.feet_w = ctrl.odometry_feet(&kin);
+        ctrl.feet_w = ctrl.odometry_feet(&kin).0;
         let com = com_world(&ctrl.feet_w, &kin, [true, true]);
         let e = ctrl
             .estimate(&q, &qd, &vec![0.0; n], &kin, com, [true, true], 1e-3)

@@ -9,7 +9,7 @@
 use super::estimate::Estimate;
 use super::phase::{LIFT_RAMP, Support};
 use super::statics::load_split;
-use super::{BalanceController, ControllerKind, Model, other};
+use super::{BalanceController, ControllerKind, Model, other, turn};
 use crate::mpc::MpcPlan;
 
 /// The CoP the stance feet must produce, and how they share the weight.
@@ -77,6 +77,13 @@ impl BalanceController {
         let now = self.time_s;
         let mut used_plan = false;
         let mut plan_fallback = false;
+        // The soles' reach holds in the feet's own frame: the stance foot's, or both feet's
+        // mean heading in double support.
+        let yaw = &self.feet_yaw_w;
+        let reach_yaw = match support {
+            Support::Swing(s) => yaw[other(s.leg) as usize],
+            _ => (yaw[0] + yaw[1]) / 2.0,
+        };
         let (rest, p_target, split, reach, loads) = match support {
             Support::WalkDouble {
                 stance,
@@ -160,10 +167,14 @@ impl BalanceController {
             }
         };
         let raw = [p_target[0] - split[0], p_target[1] - split[1]];
-        let delta = [
-            raw[0].clamp(reach[0], reach[1]),
-            raw[1].clamp(reach[2], reach[3]),
-        ];
+        let in_foot = turn(raw, -reach_yaw);
+        let delta = turn(
+            [
+                in_foot[0].clamp(reach[0], reach[1]),
+                in_foot[1].clamp(reach[2], reach[3]),
+            ],
+            reach_yaw,
+        );
         CopCommand {
             rest_m: rest,
             p_des_m: [split[0] + delta[0], split[1] + delta[1]],

@@ -19,11 +19,14 @@
 //!    torques for the CoP; swing PD;
 //! 7. [`telemetry`].
 //!
-//! **Frames.** Leg odometry keeps the ankles of the feet in contact fixed in a *world* frame whose
-//! axes are the pelvis heading (the LIPM pelvis neither yaws nor tilts; hip yaw is held at zero)
-//! and whose origin is the midpoint of the ankles at the first tick. The CoM is the mean over the
-//! feet in contact of `ankle_world − ankle_from_pelvis` (FK, levelled by the sole normals); a
-//! foot that lands is placed at `CoM + ankle_from_pelvis`, so the estimate stays continuous.
+//! **Frames.** Leg odometry keeps the ankles and headings of the feet in contact fixed in a
+//! *world* frame whose x axis is the pelvis heading at the first tick and whose origin is the
+//! midpoint of the ankles then. The pelvis heading `ψ̂` is what the feet on the ground say (their
+//! world heading less their FK yaw from the pelvis), and the FK is levelled by the sole normals
+//! and turned by `ψ̂`. The CoM is the mean over the feet in contact of
+//! `ankle_world − ankle_from_pelvis`; a foot that lands is placed at `CoM + ankle_from_pelvis`
+//! with heading `ψ̂ + its FK yaw`, so the estimate stays continuous. The stance hips hold the
+//! pelvis at the heading reference, which turns at the commanded yaw rate while walking.
 //!
 //! **Balance (double support).** Per axis the desired ZMP is `p = p_ref − K·[c − c_ref, ċ − ċ_ref]`
 //! with `K` the discrete LQR gain of the exact-ZOH LIPM at the nominal rate; the reference is the
@@ -233,6 +236,16 @@ pub struct BalanceController {
     // Odometry and support state.
     time_s: f64,
     feet_w: [[f64; 2]; 2],
+    /// World heading of each foot, fixed while it stands (set at the first tick and at each
+    /// touchdown), rad.
+    feet_yaw_w: [f64; 2],
+    /// The heading the pelvis is turned to (ψ_d): the estimate at the first tick, then the
+    /// commanded yaw rate integrated while walking, rad.
+    heading_ref_rad: f64,
+    /// This tick's heading estimate ψ̂, rad.
+    heading_rad: f64,
+    /// Its rate, low-passed over `YAW_RATE_TAU_S`, rad/s.
+    yaw_rate_rad_s: f64,
     odometry_started: bool,
     support: Support,
     last_touchdown_s: f64,
@@ -320,6 +333,10 @@ impl BalanceController {
             scratch: [[0.0; MAX_JOINTS]; 3],
             time_s: 0.0,
             feet_w: [[0.0; 2]; 2],
+            feet_yaw_w: [0.0; 2],
+            heading_ref_rad: 0.0,
+            heading_rad: 0.0,
+            yaw_rate_rad_s: 0.0,
             odometry_started: false,
             support: Support::Double,
             last_touchdown_s: f64::NEG_INFINITY,
@@ -456,12 +473,33 @@ impl BalanceController {
     ) -> Result<BalanceTelemetry, TickError> {
         estimate::check_inputs(&self.model, q, qd, tau, out.len(), dt_s)?;
         let contact = self.support.contact();
-        let kin = estimate::kinematics(&self.model, q, contact);
-        let feet_w = self.odometry_feet(&kin);
+        let yaw = self.odometry_started.then_some(&self.feet_yaw_w);
+        let kin = estimate::world_kinematics(&self.model, q, contact, yaw);
+        let (feet_w, feet_yaw_w) = self.odometry_feet(&kin);
         let com = estimate::com_world(&feet_w, &kin, contact);
+        let heading_ref = self.next_heading_ref(&kin, &feet_yaw_w, contact, dt_s);
         // An unreachable rest posture is an error, and nothing may change before it.
-        let stance = posture::stance_targets(&self.model, &kin, &feet_w, com, contact, q)?;
+        let stance = posture::stance_targets(
+            &self.model,
+            &posture::Pose {
+                kin: &kin,
+                feet_w: &feet_w,
+                feet_yaw_w: &feet_yaw_w,
+                heading_rad: heading_ref,
+            },
+            com,
+            contact,
+            q,
+        )?;
         self.feet_w = feet_w;
+        self.feet_yaw_w = feet_yaw_w;
+        self.heading_ref_rad = heading_ref;
+        if self.odometry_started {
+            let rate = (kin.heading_rad - self.heading_rad) / dt_s;
+            let a = dt_s / (YAW_RATE_TAU_S + dt_s);
+            self.yaw_rate_rad_s += a * (rate - self.yaw_rate_rad_s);
+        }
+        self.heading_rad = kin.heading_rad;
         self.odometry_started = true;
         self.time_s += dt_s;
         self.advance_command(dt_s);
@@ -481,6 +519,7 @@ impl BalanceController {
                 stance: &stance,
                 cop: &cop,
                 swing: swing_angles,
+                heading_rate_rad_s: self.heading_rate(),
                 q,
                 qd,
             },
@@ -500,16 +539,67 @@ impl BalanceController {
         Ok(self.telemetry(&est, &cop, &kin))
     }
 
-    /// The feet's odometry for this tick: as they stand, or (first tick) centred on the origin.
-    fn odometry_feet(&self, kin: &estimate::Kinematics) -> [[f64; 2]; 2] {
+    /// The feet's odometry for this tick, ankles and headings: as they stand, or (first tick)
+    /// centred on the origin, turned as the pelvis sees them.
+    fn odometry_feet(&self, kin: &estimate::Kinematics) -> ([[f64; 2]; 2], [f64; 2]) {
         if self.odometry_started {
-            return self.feet_w;
+            return (self.feet_w, self.feet_yaw_w);
         }
         let mid = [
             (kin.ankle[0].x + kin.ankle[1].x) / 2.0,
             (kin.ankle[0].y + kin.ankle[1].y) / 2.0,
         ];
-        [0, 1].map(|i| [kin.ankle[i].x - mid[0], kin.ankle[i].y - mid[1]])
+        (
+            [0, 1].map(|i| [kin.ankle[i].x - mid[0], kin.ankle[i].y - mid[1]]),
+            kin.yaw,
+        )
+    }
+
+    /// The heading reference for this tick: the estimate at the first tick; while walking,
+    /// advanced by the commanded yaw rate; always within what the stance hips can turn from
+    /// the feet on the ground (`TURN_MARGIN_RAD` inside their yaw limits). allocates: no.
+    fn next_heading_ref(
+        &self,
+        kin: &estimate::Kinematics,
+        feet_yaw_w: &[f64; 2],
+        contact: [bool; 2],
+        dt_s: f64,
+    ) -> f64 {
+        if !self.odometry_started {
+            return kin.heading_rad;
+        }
+        let mut h = self.heading_ref_rad + self.heading_rate() * dt_s;
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            if !contact[i] {
+                continue;
+            }
+            let k = JointKind::HipYaw as usize;
+            let lj = &self.model.legs[i];
+            // Hip yaw q = φ_foot − ψ, so ψ ∈ [φ − q_max, φ − q_min].
+            let lo = feet_yaw_w[i] - (lj.max_rad[k] - TURN_MARGIN_RAD);
+            let hi = feet_yaw_w[i] - (lj.min_rad[k] + TURN_MARGIN_RAD);
+            if lo <= hi {
+                h = h.clamp(lo, hi);
+            }
+        }
+        h
+    }
+
+    /// Hip `leg`'s offset from the CoM on the ground, world axes (turned by the heading
+    /// estimate), m. allocates: no.
+    fn hip_w(&self, leg: Leg) -> [f64; 2] {
+        let h = self.model.estimator.legs().hip(leg);
+        turn([h.x, h.y], self.heading_rad)
+    }
+
+    /// The rate the heading reference turns at: the commanded yaw rate while walking, rad/s.
+    fn heading_rate(&self) -> f64 {
+        if self.walk.active {
+            self.walk.filter.applied[2]
+        } else {
+            0.0
+        }
     }
 
     /// The telemetry of a tick. allocates: no.
@@ -560,8 +650,22 @@ impl BalanceController {
             contact: self.support.contact(),
             next_footsteps,
             footstep_count,
+            heading_rad: self.heading_rad,
+            yaw_rate_rad_s: self.yaw_rate_rad_s,
         }
     }
+}
+
+/// Time constant of the yaw-rate estimate's low-pass, s.
+const YAW_RATE_TAU_S: f64 = 0.05;
+
+/// How far inside its yaw limits a stance hip keeps the heading reference, rad.
+const TURN_MARGIN_RAD: f64 = 0.1;
+
+/// `v` (world) in the frame turned by `yaw_rad`, or back with `-yaw_rad`. allocates: no.
+fn turn(v: [f64; 2], yaw_rad: f64) -> [f64; 2] {
+    let (s, c) = yaw_rad.sin_cos();
+    [c * v[0] - s * v[1], s * v[0] + c * v[1]]
 }
 
 /// The other leg.

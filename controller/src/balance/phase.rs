@@ -52,6 +52,10 @@ pub struct Swing {
     pub walk: bool,
     /// Walking: the capture point's planned offset from the stance ankle at the start, m.
     pub offset_m: [f64; 2],
+    /// The foot's world heading when it lifted, rad.
+    pub from_yaw_rad: f64,
+    /// The world heading it lands with, rad.
+    pub to_yaw_rad: f64,
 }
 
 impl Swing {
@@ -216,6 +220,7 @@ impl BalanceController {
                 }
                 let c = est.com_m;
                 self.feet_w[i] = [c[0] + kin.ankle[i].x, c[1] + kin.ankle[i].y];
+                self.feet_yaw_w[i] = kin.yaw[i];
                 self.last_touchdown_s = now;
                 if s.lift {
                     self.lift_done = true;
@@ -249,6 +254,13 @@ impl BalanceController {
             last_q: self.model.estimator.leg_angles(q, leg),
             walk: false,
             offset_m: [0.0; 2],
+            from_yaw_rad: self.feet_yaw_w[leg as usize],
+            // A capture step lands square to the heading; a lift comes back as it was.
+            to_yaw_rad: if lift {
+                self.feet_yaw_w[leg as usize]
+            } else {
+                self.heading_ref_rad
+            },
         }
     }
 

@@ -3,24 +3,49 @@
 //! after a push, over the current CoM); in single support the stance leg holds the current CoM's
 //! posture (its torques do not move a LIPM body; the ankle's do). A double-support leg that
 //! reaches neither is an error, and the tick then changes nothing.
+//!
+//! The pelvis is held at the heading reference `ψ_d`: each stance foot keeps its world heading
+//! `φ`, so its hip yaw target is `φ − ψ_d`, and the leg's other joints are solved for the
+//! pelvis turned to `ψ_d`. Walking on a curve, `ψ_d` turns at the commanded yaw rate and the
+//! stance hips turn the pelvis over the feet.
 
 use super::estimate::Kinematics;
 use super::{Model, TickError};
+use crate::kinematics::rot_z;
 use keel_robot::Leg;
 use nalgebra::Vector3;
+
+/// Where the feet stand and the heading the pelvis should have.
+pub struct Pose<'a> {
+    /// This tick's kinematics.
+    pub kin: &'a Kinematics,
+    /// Ankles, world, m.
+    pub feet_w: &'a [[f64; 2]; 2],
+    /// Foot headings, world, rad.
+    pub feet_yaw_w: &'a [f64; 2],
+    /// The heading reference ψ_d, rad.
+    pub heading_rad: f64,
+}
 
 /// Joint targets of each stance leg, chain order (zeros for a leg in the air). allocates: no.
 pub fn stance_targets(
     m: &Model,
-    kin: &Kinematics,
-    feet_w: &[[f64; 2]; 2],
+    pose: &Pose,
     com: [f64; 2],
     contact: [bool; 2],
     q: &[f64],
 ) -> Result<[[f64; 6]; 2], TickError> {
+    let Pose {
+        kin,
+        feet_w,
+        feet_yaw_w,
+        heading_rad,
+    } = *pose;
     let rest_com_rel = |rest: [f64; 2], foot: [f64; 2]| {
         Vector3::new(foot[0] - rest[0], foot[1] - rest[1], -m.com_height_m)
     };
+    // World → the pelvis frame of an upright pelvis at the reference heading (tilt as now).
+    let to_pelvis = (rot_z(heading_rad) * kin.tilt).transpose();
     let double_rest = m.double_rest(feet_w);
     let legs = m.estimator.legs();
     let mut targets = [[0.0; 6]; 2];
@@ -32,8 +57,8 @@ pub fn stance_targets(
         let at = |centre: [f64; 2]| {
             legs.inverse(
                 leg,
-                &(kin.level.transpose() * rest_com_rel(centre, feet_w[i])),
-                0.0,
+                &(to_pelvis * rest_com_rel(centre, feet_w[i])),
+                feet_yaw_w[i] - heading_rad,
             )
         };
         targets[i] = if contact == [true, true] {
@@ -59,9 +84,15 @@ mod tests {
         let (_, ctrl, plant) = reference_controller(&BalanceParams::default());
         let (q, _) = plant.joint_state();
         let kin = kinematics(&ctrl.model, &q, [true, true]);
-        let feet = ctrl.odometry_feet(&kin);
+        let (feet, yaw) = ctrl.odometry_feet(&kin);
         let com = com_world(&feet, &kin, [true, true]);
-        let t = stance_targets(&ctrl.model, &kin, &feet, com, [true, true], &q).unwrap();
+        let pose = Pose {
+            kin: &kin,
+            feet_w: &feet,
+            feet_yaw_w: &yaw,
+            heading_rad: 0.0,
+        };
+        let t = stance_targets(&ctrl.model, &pose, com, [true, true], &q).unwrap();
         for leg in Leg::BOTH {
             let measured = ctrl.model.estimator.leg_angles(&q, leg);
             for k in 0..6 {
@@ -80,10 +111,16 @@ mod tests {
         let (_, ctrl, plant) = reference_controller(&BalanceParams::default());
         let (q, _) = plant.joint_state();
         let kin = kinematics(&ctrl.model, &q, [true, true]);
-        let mut feet = ctrl.odometry_feet(&kin);
+        let (mut feet, yaw) = ctrl.odometry_feet(&kin);
         feet[0][0] += 2.0; // the left foot two metres ahead of where the legs can be
         let com = [0.0, 0.0];
-        let e = stance_targets(&ctrl.model, &kin, &feet, com, [true, true], &q).unwrap_err();
+        let pose = Pose {
+            kin: &kin,
+            feet_w: &feet,
+            feet_yaw_w: &yaw,
+            heading_rad: 0.0,
+        };
+        let e = stance_targets(&ctrl.model, &pose, com, [true, true], &q).unwrap_err();
         assert_eq!(e, TickError::RestPostureUnreachable { leg: Leg::Left });
     }
 }

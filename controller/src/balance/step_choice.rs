@@ -49,26 +49,29 @@ impl BalanceController {
         let xi_td = stepping::predict_capture_point(xi, p, force, w, m.mass_kg, t);
         let c_td = stepping::predict_com(c, v, p, force, w, m.mass_kg, t);
         let legs = m.estimator.legs();
-        let stance_hip = legs.hip(other(leg));
-        let stretch = (c_td[0] + stance_hip.x - a[0]).hypot(c_td[1] + stance_hip.y - a[1]);
+        let stance_hip = self.hip_w(other(leg));
+        let stretch = (c_td[0] + stance_hip[0] - a[0]).hypot(c_td[1] + stance_hip[1] - a[1]);
         let stance_reach = legs.stance_reach_m(m.com_height_m);
         if stretch > stance_reach {
             return -1.0 - (stretch - stance_reach);
         }
-        let hip = legs.hip(leg);
+        let hip = self.hip_w(leg);
         let to = stepping::foothold(
             xi_td,
-            [c_td[0] + hip.x, c_td[1] + hip.y],
+            [c_td[0] + hip[0], c_td[1] + hip[1]],
             a,
             leg.side(),
             sp.max_reach_m,
             sp.min_foot_separation_m,
+            self.heading_ref_rad,
         );
         let mut feet = self.feet_w;
         feet[leg as usize] = to;
+        let mut yaw = self.feet_yaw_w;
+        yaw[leg as usize] = self.heading_ref_rad;
         let poly = ConvexPolygon::from_feet(&Leg::BOTH.map(|l| FootPlacement {
             ankle_xy_m: feet[l as usize],
-            yaw_rad: 0.0,
+            yaw_rad: yaw[l as usize],
             sole_bounds_m: m.sole_bounds[l as usize],
         }));
         poly.map_or(f64::NEG_INFINITY, |p| {

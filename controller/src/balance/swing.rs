@@ -34,7 +34,7 @@ impl BalanceController {
         let phase = s.phase(now).max(0.0);
         let stance = other(s.leg) as usize;
         if s.walk && phase < sp.replan_until {
-            s.to_m = self.walk_foothold(&s, est, cop);
+            (s.to_m, s.to_yaw_rad) = self.walk_foothold(&s, est, cop);
         } else if !s.lift && phase < sp.replan_until {
             let t_rem = (s.duration_s - (now - s.started_s)).max(0.0) + sp.landing_delay_s;
             let (xi, p, f, w) = (est.capture_point_m, cop.p_des_m, est.force_n, m.omega_per_s);
@@ -46,14 +46,15 @@ impl BalanceController {
             let off = sp.capture_offset_m;
             let xi_td = [xi_pred[0] + d[0] / len * off, xi_pred[1] + d[1] / len * off];
             let c_td = stepping::predict_com(est.com_m, est.com_vel_m_s, p, f, w, m.mass_kg, t_rem);
-            let hip = m.estimator.legs().hip(s.leg);
+            let hip = self.hip_w(s.leg);
             s.to_m = stepping::foothold(
                 xi_td,
-                [c_td[0] + hip.x, c_td[1] + hip.y],
+                [c_td[0] + hip[0], c_td[1] + hip[1]],
                 self.feet_w[stance],
                 s.leg.side(),
                 sp.max_reach_m,
                 sp.min_foot_separation_m,
+                self.heading_ref_rad,
             );
         }
         let blend = stepping::min_jerk(phase);
@@ -66,7 +67,13 @@ impl BalanceController {
         let c = est.com_m;
         let sole_level = Vector3::new(target[0] - c[0], target[1] - c[1], kin.sole[stance].z + z);
         let sole = kin.level.transpose() * sole_level;
-        if let Ok(a) = m.estimator.legs().inverse(s.leg, &sole, 0.0) {
+        // The foot turns from its heading at lift-off to its landing heading with the path.
+        let yaw = s.from_yaw_rad + (s.to_yaw_rad - s.from_yaw_rad) * blend;
+        if let Ok(a) = m
+            .estimator
+            .legs()
+            .inverse(s.leg, &sole, yaw - kin.heading_rad)
+        {
             s.last_q = a;
         }
         (Support::Swing(s), Some((s.leg, s.last_q)))
@@ -113,6 +120,8 @@ mod tests {
             last_q: ctrl.model.estimator.leg_angles(&q, Leg::Right),
             walk: false,
             offset_m: [0.0; 2],
+            from_yaw_rad: 0.0,
+            to_yaw_rad: 0.0,
         };
         let cop = ctrl.cop_command(Support::Swing(swing), &est, None);
         let (support, angles) = ctrl.plan_swing(Support::Swing(swing), &est, &cop, &kin);

@@ -67,6 +67,10 @@ pub struct WalkTelemetry {
     pub next_footsteps: [[f64; 3]; 2],
     /// Valid `next_footsteps`.
     pub footstep_count: u32,
+    /// Estimated pelvis heading (odometry of the feet on the ground), rad, not wrapped.
+    pub heading_rad: f64,
+    /// Its rate, low-passed, rad/s.
+    pub yaw_rate_rad_s: f64,
 }
 
 pub use ipc_types::Phase;
@@ -96,9 +100,8 @@ impl BalanceTelemetry {
         s.zmp_m = self.zmp_estimated_m;
         s.capture_point_m = self.capture_point_m;
         s.zmp_margin_m = self.zmp_margin_m;
-        // The pelvis keeps the odometry frame's heading (turning is not implemented yet).
-        s.heading_rad = 0.0;
-        s.yaw_rate_rad_s = 0.0;
+        s.heading_rad = w.heading_rad;
+        s.yaw_rate_rad_s = w.yaw_rate_rad_s;
         for i in 0..2 {
             s.feet[i] = FootState {
                 ankle_m: w.feet_m[i],

@@ -494,22 +494,19 @@ fn stance_joints_hold_the_rest_posture_ankles_are_pure_torque_and_knees_carry_th
                 }
             }
         }
-        assert_eq!(
-            cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad,
-            0.0
-        );
+        let yaw = cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad;
+        assert!(yaw.abs() < 1e-12, "{yaw}");
     }
-    // A yawed hip reading is commanded back to zero.
+    // A yawed hip reading (the pelvis turned over the standing feet) is commanded back to
+    // the heading it had.
     let (mut q, qd) = plant.joint_state();
     for leg in Leg::BOTH {
         q[robot.joint_index(leg, JointKind::HipYaw)] = 0.1;
     }
     ctl.tick(&q, &qd, &plant.tau, DT, &mut cmd).unwrap();
     for leg in Leg::BOTH {
-        assert_eq!(
-            cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad,
-            0.0
-        );
+        let yaw = cmd[robot.joint_index(leg, JointKind::HipYaw)].position_rad;
+        assert!(yaw.abs() < 1e-12, "{yaw}");
     }
     // At rest the rest posture is the measured one: the legs are commanded where they are.
     plant.c = [0.0, 0.0];

@@ -7,7 +7,7 @@
 use super::estimate::Estimate;
 use super::law::CopCommand;
 use super::phase::{Support, Swing};
-use super::{BalanceController, other};
+use super::{BalanceController, other, turn};
 use crate::stepping;
 use crate::walk::{
     CommandFilter, GaitNumbers, GaitTable, foothold_for, nominal_step, steady_offset,
@@ -159,31 +159,48 @@ impl BalanceController {
         })
     }
 
+    /// The heading the pelvis reference will have `ahead_s` from now, turning at the planned
+    /// yaw rate, rad. allocates: no.
+    fn heading_ahead(&self, ahead_s: f64) -> f64 {
+        self.heading_ref_rad + self.walk.filter.applied[2] * ahead_s
+    }
+
     /// The planned capture-point offset from `stance`'s ankle at the start of its single
-    /// support, for the velocity now. allocates: no.
-    fn walk_offset(&self, stance: Leg) -> [f64; 2] {
+    /// support, for the velocity now, when the step off `stance` lands at heading
+    /// `heading_rad` (and the one after it a step's turn later). allocates: no.
+    fn walk_offset(&self, stance: Leg, heading_rad: f64) -> [f64; 2] {
         let g = self.gait();
         let v = self.walk.planned_velocity();
         let side = stance.side();
+        let turn_per_step = v[2] * g.period_s;
         steady_offset(
-            nominal_step(side, v, &g),
-            nominal_step(-side, v, &g),
+            turn(nominal_step(side, v, &g), heading_rad),
+            turn(nominal_step(-side, v, &g), heading_rad + turn_per_step),
             &g,
             self.model.omega_per_s,
         )
+    }
+
+    /// The heading a walking foot lands with when it touches down `t_rem_s` from now: half
+    /// way through the turn it will stand for (a double support, the other foot's swing,
+    /// a double support), so its hip turns equally either side of straight. allocates: no.
+    fn landing_yaw(&self, t_rem_s: f64) -> f64 {
+        let g = self.gait();
+        self.heading_ahead(t_rem_s + (g.period_s + g.double_s()) / 2.0)
     }
 
     /// Where the weight shift before a walk puts the CoM: the planned start of the first
     /// single support (at rest, capture point and CoM coincide). allocates: no.
     pub(super) fn walk_shift_target(&self, stance: Leg) -> [f64; 2] {
         let a = self.feet_w[stance as usize];
-        let o = self.walk_offset(stance);
+        let o = self.walk_offset(stance, self.heading_ahead(self.gait().single_s()));
         [a[0] + o[0], a[1] + o[1]]
     }
 
     /// A walking step of `leg` starting now. allocates: no.
     pub(super) fn walk_swing(&self, leg: Leg, now: f64, q: &[f64]) -> Swing {
         let g = self.gait();
+        let t_ss = g.single_s();
         Swing {
             leg,
             lift: false,
@@ -194,15 +211,22 @@ impl BalanceController {
             to_m: self.feet_w[leg as usize],
             last_q: self.model.estimator.leg_angles(q, leg),
             walk: true,
-            offset_m: self.walk_offset(other(leg)),
+            offset_m: self.walk_offset(other(leg), self.heading_ahead(t_ss)),
+            from_yaw_rad: self.feet_yaw_w[leg as usize],
+            to_yaw_rad: self.landing_yaw(t_ss),
         }
     }
 
     /// The foothold of walking step `s`: the ankle whose double support starts the next single
     /// support at its planned offset (from the capture point predicted at touchdown under the
-    /// present CoP and force), within the leg's reach and clear of the stance foot.
-    /// allocates: no.
-    pub(super) fn walk_foothold(&self, s: &Swing, est: &Estimate, cop: &CopCommand) -> [f64; 2] {
+    /// present CoP and force), within the leg's reach and clear of the stance foot; and the
+    /// heading it lands with. allocates: no.
+    pub(super) fn walk_foothold(
+        &self,
+        s: &Swing,
+        est: &Estimate,
+        cop: &CopCommand,
+    ) -> ([f64; 2], f64) {
         let m = &self.model;
         let sp = &m.params.stepping;
         let g = self.gait();
@@ -210,19 +234,24 @@ impl BalanceController {
         let t_rem = (s.duration_s - (now - s.started_s)).max(0.0) + sp.landing_delay_s;
         let (xi, p, f, w) = (est.capture_point_m, cop.p_des_m, est.force_n, m.omega_per_s);
         let xi_td = stepping::predict_capture_point(xi, p, f, w, m.mass_kg, t_rem);
-        // The next single support stands on the landing foot.
-        let o_next = self.walk_offset(s.leg);
+        // The next single support stands on the landing foot; its step lands a step later.
+        let heading_td = self.heading_ahead(t_rem);
+        let o_next = self.walk_offset(s.leg, self.heading_ahead(t_rem + g.period_s));
         let target = foothold_for(xi_td, p, o_next, &g, w);
         let c_td = stepping::predict_com(est.com_m, est.com_vel_m_s, p, f, w, m.mass_kg, t_rem);
-        let hip = m.estimator.legs().hip(s.leg);
-        stepping::foothold(
+        // The hip where the pelvis will be turned at touchdown.
+        let h = m.estimator.legs().hip(s.leg);
+        let hip = turn([h.x, h.y], heading_td);
+        let to = stepping::foothold(
             target,
-            [c_td[0] + hip.x, c_td[1] + hip.y],
+            [c_td[0] + hip[0], c_td[1] + hip[1]],
             self.feet_w[other(s.leg) as usize],
             s.leg.side(),
             sp.max_reach_m,
             sp.min_foot_separation_m,
-        )
+            heading_td,
+        );
+        (to, self.landing_yaw(t_rem))
     }
 
     /// The phase after walking step `leg` touched down: the double support towards the next
@@ -231,17 +260,22 @@ impl BalanceController {
     pub(super) fn walk_touchdown(&mut self, leg: Leg, now: f64, v: [f64; 2]) -> Support {
         let stop_speed = self.model.params.walking.stop_speed_m_s;
         let still = !self.walk.filter.wants_motion(now, &self.model.gaits);
-        let aligned = (self.feet_w[0][0] - self.feet_w[1][0]).abs() < FEET_ALIGNED_M;
         let (i, st) = (leg as usize, other(leg) as usize);
-        let d = [
-            self.feet_w[i][0] - self.feet_w[st][0],
-            self.feet_w[i][1] - self.feet_w[st][1],
-        ];
+        // The step in the heading frame: forward along the heading, then sideways.
+        let d = turn(
+            [
+                self.feet_w[i][0] - self.feet_w[st][0],
+                self.feet_w[i][1] - self.feet_w[st][1],
+            ],
+            -self.heading_rad,
+        );
+        let aligned = d[0].abs() < FEET_ALIGNED_M;
         if let Some(t0) = self.walk.last_touchdown_s {
             self.walk.learn(d, now - t0);
         }
         self.walk.last_touchdown_s = Some(now);
         self.advance_gait();
+        let v = turn(v, -self.heading_rad);
         if !self.model.params.walking.enabled || (still && v[0].abs() < stop_speed && aligned) {
             self.walk.active = false;
             self.walk.last_step = None;
@@ -262,19 +296,28 @@ impl BalanceController {
         let mut out = [[0.0; 3]; 2];
         let g = self.gait();
         let v = self.walk.planned_velocity();
-        // The foot landing next (on `leg`'s side), then the other one after it.
-        let (first, leg) = match self.support {
-            Support::Swing(s) if s.walk => (s.to_m, s.leg),
+        // The foot landing next (on `leg`'s side) and its heading, then the other one after it.
+        let (first, yaw, leg) = match self.support {
+            Support::Swing(s) if s.walk => (s.to_m, s.to_yaw_rad, s.leg),
             Support::WalkDouble { stance, .. } => {
                 let a = self.feet_w[stance as usize];
-                let d = nominal_step(stance.side(), v, &g);
-                ([a[0] + d[0], a[1] + d[1]], other(stance))
+                let t = g.double_s() + g.single_s();
+                let d = turn(nominal_step(stance.side(), v, &g), self.heading_ahead(t));
+                (
+                    [a[0] + d[0], a[1] + d[1]],
+                    self.landing_yaw(t),
+                    other(stance),
+                )
             }
             _ => return (out, 0),
         };
-        let d = nominal_step(leg.side(), v, &g);
-        out[0] = [first[0], first[1], 0.0];
-        out[1] = [first[0] + d[0], first[1] + d[1], 0.0];
+        let turn_per_step = v[2] * g.period_s;
+        let d = turn(
+            nominal_step(leg.side(), v, &g),
+            yaw + turn_per_step - (g.period_s + g.double_s()) / 2.0 * v[2],
+        );
+        out[0] = [first[0], first[1], yaw];
+        out[1] = [first[0] + d[0], first[1] + d[1], yaw + turn_per_step];
         (out, 2)
     }
 }

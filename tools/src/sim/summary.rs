@@ -73,6 +73,11 @@ pub struct SimReport {
     /// Ground path length of the CoM (plant truth, averaged over 1 s windows so that the sway
     /// of each step does not count), m.
     pub distance_m: f64,
+    /// Largest distance of the CoM from where it started (plant truth), m: a circle's diameter.
+    pub farthest_from_start_m: f64,
+    /// The controller's heading estimate at the end (its robot state), rad: compare with
+    /// `final_yaw_rad`.
+    pub heading_estimate_rad: f64,
     /// `distance_m` over the simulated time, m/s.
     pub mean_speed_m_s: f64,
     /// Velocity commands the controller clamped to its limits.
@@ -171,6 +176,8 @@ impl SimReport {
             final_com_m: [truth.com_m[0], truth.com_m[1]],
             final_yaw_rad: truth.yaw_rad,
             distance_m,
+            farthest_from_start_m: farthest_from_start(&m.points),
+            heading_estimate_rad: state.heading_rad,
             mean_speed_m_s: if truth.sim_time_s > 0.0 {
                 distance_m / truth.sim_time_s
             } else {
@@ -205,6 +212,17 @@ impl SimReport {
 }
 
 /// Path length of the CoM through the means of consecutive 1 s windows (plus the ends), m.
+/// Largest distance of any point from the first, m.
+fn farthest_from_start(points: &[crate::report::TruthPoint]) -> f64 {
+    let Some(first) = points.first() else {
+        return 0.0;
+    };
+    points
+        .iter()
+        .map(|p| (p.com[0] - first.com[0]).hypot(p.com[1] - first.com[1]))
+        .fold(0.0, f64::max)
+}
+
 fn path_length_1s(points: &[crate::report::TruthPoint]) -> f64 {
     let Some(first) = points.first() else {
         return 0.0;

@@ -3,7 +3,8 @@
 # during that run), flood.json (a run while cangen floods vcan1 with junk frames),
 # busdown.json (a run during which vcan1 goes down for 0.2 s of simulated time and comes back),
 # latency.json (`keel latency` on vcan0 beside a raw SocketCAN socket; TCG timing, shape only),
-# record.json (a run recorded with `keel sim --record`: the buses through raw sockets).
+# record.json (a run recorded with `keel sim --record`: the buses through raw sockets),
+# walk.json (the 10 m walk of tests/scenarios/walk_10m.toml).
 set -u
 out=${KEEL_OUT:?}
 scratch=/tmp/hil
@@ -42,5 +43,7 @@ status=$?
 
 keel latency --bus vcan0 --count 100 --interval 2000 --json > "$out/latency.json" || exit $?
 keel sim --lockstep --duration 1 --bus socketcan --json --instance hil4 \
-    --record "$scratch/run.mcap" > "$out/record.json"
+    --record "$scratch/run.mcap" > "$out/record.json" || exit $?
+keel sim --lockstep --duration 32 --bus socketcan --json --instance hil5 \
+    --scenario tests/scenarios/walk_10m.toml > "$out/walk.json"
 exit $?

@@ -146,8 +146,22 @@ fn full_stack_over_real_socketcan_in_a_vm() {
         topics["/keel/plant/truth"]["messages"].as_u64().unwrap() > 1000,
         "{rec}"
     );
-    // No wall-clock guard decided anything in any of the three runs.
-    for (name, run) in [("stand", &r), ("flood", &f), ("bus down", &d)] {
+    // The 10 m walk over real SocketCAN, by the criteria of the shared-memory walk
+    // (tests/tests/walking.rs): no fall, no trip, the CoP inside the support, within 5 % of
+    // the commanded 10.125 m, less than 0.2 m of drift, standing at the end.
+    let w = report(&out.join("walk.json"));
+    assert_eq!(w["bus"], "socketcan", "{w}");
+    assert_eq!(w["fell"], false, "{w}");
+    assert_eq!(w["controller_fault"], false, "{w}");
+    assert_eq!(w["watchdog_trips"], 0, "{w}");
+    assert!(w["zmp_margin_min_m"].as_f64().unwrap() > 0.0, "{w}");
+    let x = w["final_com_m"][0].as_f64().unwrap();
+    let y = w["final_com_m"][1].as_f64().unwrap();
+    assert!((x - 10.125).abs() < 0.05 * 10.125, "walked {x} m: {w}");
+    assert!(y.abs() < 0.2, "drift {y} m: {w}");
+    assert_eq!(w["walking_at_end"], false, "{w}");
+    // No wall-clock guard decided anything in any of the runs.
+    for (name, run) in [("stand", &r), ("flood", &f), ("bus down", &d), ("walk", &w)] {
         assert_eq!(run["lockstep_stalls"], 0, "{name}: {run}");
         assert_eq!(run["lockstep_lost_frames"], 0, "{name}: {run}");
     }

@@ -220,7 +220,7 @@ fn topview(d: &Data, robot: &keel_robot::RobotConfig, out: &Path) -> Res {
             p("zmp_estimated"),
             p("capture_point"),
             feet,
-            "support frame, controller estimate, nominal stance",
+            "controller odometry frame, controller estimate, nominal stance",
         )
     };
     let all = com
@@ -267,17 +267,19 @@ fn topview(d: &Data, robot: &keel_robot::RobotConfig, out: &Path) -> Res {
                 .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
         }
     }
-    for (pts, color, name) in [
-        (&zmp, RGBColor(220, 120, 0), "ZMP (CoP)"),
-        (&cp, RGBColor(0, 150, 0), "capture point"),
-        (&com, RGBColor(30, 60, 200), "CoM"),
+    // The CoP jumps back and forth between the soles; a wide polyline's mitred joins at such
+    // reversals shoot out as long spikes, so it is drawn one pixel wide.
+    for (pts, color, name, width) in [
+        (&zmp, RGBColor(220, 120, 0), "ZMP (CoP)", 1),
+        (&cp, RGBColor(0, 150, 0), "capture point", 2),
+        (&com, RGBColor(30, 60, 200), "CoM", 2),
     ] {
         chart
             .draw_series(LineSeries::new(
                 pts.iter()
                     .copied()
                     .filter(|(x, y)| x.is_finite() && y.is_finite()),
-                color.stroke_width(2),
+                color.stroke_width(width),
             ))
             .map_err(err)?
             .label(name)
@@ -362,7 +364,7 @@ fn timeseries(d: &Data, rate_hz: f64, out: &Path) -> Res {
     let grey = RGBColor(120, 120, 120);
     panel(
         &areas[0],
-        "forward (x), support frame",
+        "x, controller odometry frame (x = heading at start)",
         "mm",
         &[
             ("CoM x", blue, s(&["com", "x"], 1e3)),
@@ -373,7 +375,7 @@ fn timeseries(d: &Data, rate_hz: f64, out: &Path) -> Res {
     )?;
     panel(
         &areas[1],
-        "sideways (y), support frame",
+        "y, controller odometry frame",
         "mm",
         &[
             ("CoM y", blue, s(&["com", "y"], 1e3)),

@@ -24,6 +24,54 @@ pub fn bin_dir() -> PathBuf {
     dir
 }
 
+/// The workspace root.
+pub fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ sits in the workspace")
+        .to_path_buf()
+}
+
+/// The Python of a venv under `target/<name>` holding the PyPI package `requirement`; `probe`
+/// is a Python statement that succeeds once it is installed. Made on first use; panics with
+/// pip's own words when the package cannot be had.
+pub fn python_venv(name: &str, requirement: &str, probe: &str) -> PathBuf {
+    let venv = workspace().join("target").join(name);
+    let py = venv.join("bin/python");
+    let ok = |py: &Path| {
+        Command::new(py)
+            .args(["-c", probe])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if py.exists() && ok(&py) {
+        return py;
+    }
+    let out = Command::new("python3")
+        .args(["-m", "venv"])
+        .arg(&venv)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "python3 -m venv {} failed: {}",
+        venv.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = Command::new(venv.join("bin/pip"))
+        .args(["install", "--quiet", requirement])
+        .output()
+        .expect("pip runs");
+    assert!(
+        out.status.success() && ok(&py),
+        "pip install {requirement} (PyPI) into {} failed:\n{}{}",
+        venv.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    py
+}
+
 /// Path of one Keel binary.
 pub fn bin(name: &str) -> PathBuf {
     bin_dir().join(name)

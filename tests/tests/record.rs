@@ -6,57 +6,12 @@
 //! skipped spanning the sequence numbers recorded.
 
 use serde_json::Value;
-use std::path::{Path, PathBuf};
+
 use std::process::Command;
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
-}
-
-/// A venv with the `mcap` package; panics with pip's own words when it cannot be had.
-fn python_with_mcap() -> PathBuf {
-    let venv = workspace().join("target/py-mcap");
-    let py = venv.join("bin/python");
-    let ok = |py: &Path| {
-        Command::new(py)
-            .args(["-c", "import mcap.reader"])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    if py.exists() && ok(&py) {
-        return py;
-    }
-    let out = Command::new("python3")
-        .args(["-m", "venv"])
-        .arg(&venv)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "python3 -m venv {} failed: {}",
-        venv.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = Command::new(venv.join("bin/pip"))
-        .args(["install", "--quiet", "mcap"])
-        .output()
-        .expect("pip runs");
-    assert!(
-        out.status.success() && ok(&py),
-        "pip install mcap (PyPI) into {} failed:\n{}{}",
-        venv.display(),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    py
-}
 
 #[test]
 fn a_recorded_lockstep_run_reads_back_with_every_channel_schema_and_count() {
-    let py = python_with_mcap();
+    let py = keel_tests::python_venv("py-mcap", "mcap", "import mcap.reader");
     let file = std::env::temp_dir().join(format!(
         "keel-record-{}.mcap",
         keel_tests::unique_instance("rec")
@@ -74,7 +29,7 @@ fn a_recorded_lockstep_run_reads_back_with_every_channel_schema_and_count() {
     let cycles = 2000u64;
     assert_eq!(run.f64("ticks") as u64, cycles + 1, "{}", run.report);
     let out = Command::new(&py)
-        .arg(workspace().join("tests/py/read_mcap.py"))
+        .arg(keel_tests::workspace().join("tests/py/read_mcap.py"))
         .arg(&file)
         .arg(cycles.to_string())
         .output()

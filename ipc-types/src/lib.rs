@@ -383,8 +383,13 @@ pub struct ControllerTelemetry {
     pub fault: u32,
     /// The joint (or leg) the fault names, else 0.
     pub fault_joint: u32,
+    /// The leg of the step in the air: 0 none (or a scripted lift), 1 left, 2 right.
+    pub swing_leg: u32,
     /// Reserved, zero.
     pub reserved: u32,
+    /// That step as planned now: its landing ankle less the stance ankle, controller's
+    /// odometry frame, m (zero with no step in the air).
+    pub swing_step_m: [f64; 2],
 }
 
 /// Length of a gait name on the wire, bytes (UTF-8, zero-padded).
@@ -719,7 +724,7 @@ mod tests {
         assert_eq!(align_of::<JointStateSample>(), 8);
         assert_eq!(
             size_of::<ControllerTelemetry>(),
-            16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8 + 8
+            16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8 + 8 + 8 + 16
         );
         assert_eq!(size_of::<VelocityCommand>(), 16 + 24 + 16 + 8);
         assert_eq!(size_of::<CommandAck>(), 16 + 16);

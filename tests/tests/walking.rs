@@ -51,6 +51,10 @@ fn walks_10_m_straight_at_the_walk_gaits_speed() {
         r.report
     );
     assert_eq!(r.f64("commands_clamped"), 0.0, "{}", r.report);
+    // Every step landed where the controller last planned it, relative to the standing foot
+    // (plant truth against plan), within 3 cm.
+    let e = r.f64("max_foot_placement_error_m");
+    assert!(e < 0.03, "a step landed {e} m off its plan: {}", r.report);
 }
 
 #[test]

@@ -629,6 +629,13 @@ impl BalanceController {
             used_plan: cop.used_plan,
             plan_fallback: cop.plan_fallback,
             walk: self.walk_telemetry(kin),
+            swing_step: match self.support {
+                Support::Swing(s) if !s.lift => {
+                    let a = self.feet_w[other(s.leg) as usize];
+                    Some((s.leg, [s.to_m[0] - a[0], s.to_m[1] - a[1]]))
+                }
+                _ => None,
+            },
         }
     }
 }

@@ -40,6 +40,9 @@ pub struct BalanceTelemetry {
     pub plan_fallback: bool,
     /// Walking and the feet.
     pub walk: WalkTelemetry,
+    /// The step in the air (not a scripted lift) and its planned landing less the stance
+    /// ankle, m.
+    pub swing_step: Option<(keel_robot::Leg, [f64; 2])>,
 }
 
 /// Walking, the command and the feet, for the robot state.
@@ -90,6 +93,10 @@ impl BalanceTelemetry {
         t.observer_force_n = self.observer_force_n;
         t.phase = self.phase as u32;
         t.steps_taken = self.steps_taken;
+        (t.swing_leg, t.swing_step_m) = match self.swing_step {
+            Some((leg, d)) => (leg as u32 + 1, d),
+            None => (0, [0.0; 2]),
+        };
     }
 
     /// Fills the robot state (the loop fills header, time and mode). allocates: no.

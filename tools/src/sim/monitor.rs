@@ -173,6 +173,14 @@ pub struct Monitor {
     pub touchdowns: u32,
     /// When the last foot landed, s.
     pub last_touchdown_s: Option<f64>,
+    /// Each landing (plant truth): the period, the leg (1 left, 2 right) and the landed ankle
+    /// less the other ankle, m.
+    landings: Vec<(u64, u32, [f64; 2])>,
+    /// Each step the controller planned, as it stood on the step's last tick in the air: the
+    /// joint state it came from (= period), the leg, the planned landing less the stance ankle.
+    plans: Vec<(u64, u32, [f64; 2])>,
+    /// The step in the air at the last telemetry sample.
+    swing_now: Option<(u64, u32, [f64; 2])>,
     wake: Histogram<u64>,
     compute: Histogram<u64>,
     mpc: Histogram<u64>,
@@ -236,6 +244,9 @@ impl Monitor {
             lift_offs: 0,
             touchdowns: 0,
             last_touchdown_s: None,
+            landings: Vec::new(),
+            plans: Vec::new(),
+            swing_now: None,
             wake: histogram(),
             compute: histogram(),
             mpc: histogram(),
@@ -252,6 +263,27 @@ impl Monitor {
     pub fn trace_to(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
         self.trace = Some(csv::Writer::from_path(path)?);
         Ok(())
+    }
+
+    /// The largest difference between a step as it landed (plant truth: the landed ankle less
+    /// the standing one) and as the controller last planned it, m, over the steps matched (a
+    /// landing of the same leg within 0.1 s before to 0.2 s after the plan's last tick in the
+    /// air, at `rate_hz` periods per second); `None` without any step.
+    pub fn max_foot_placement_error_m(&self, rate_hz: f64) -> Option<f64> {
+        let (before, after) = ((0.1 * rate_hz) as u64, (0.2 * rate_hz) as u64);
+        let mut worst: Option<f64> = None;
+        for &(end, leg, planned) in &self.plans {
+            let landing = self
+                .landings
+                .iter()
+                .filter(|l| l.1 == leg && l.0 + before >= end && l.0 <= end + after)
+                .min_by_key(|l| l.0.abs_diff(end));
+            if let Some(&(_, _, landed)) = landing {
+                let e = (landed[0] - planned[0]).hypot(landed[1] - planned[1]);
+                worst = Some(worst.map_or(e, |w: f64| w.max(e)));
+            }
+        }
+        worst
     }
 
     /// Takes every new sample of the three rings.
@@ -302,6 +334,9 @@ impl Monitor {
                 if prev[i] == 0 && contact[i] != 0 {
                     self.touchdowns += 1;
                     self.last_touchdown_s = Some(t.sim_time_s);
+                    let (a, b) = (t.feet[i].ankle_m, t.feet[1 - i].ankle_m);
+                    self.landings
+                        .push((t.periods, i as u32 + 1, [a[0] - b[0], a[1] - b[1]]));
                 }
             }
         }
@@ -326,6 +361,14 @@ impl Monitor {
             return Ok(());
         }
         self.n_tel += 1;
+        // A step ends when the telemetry stops naming it: keep its last plan.
+        let now = (t.swing_leg != 0).then_some((t.state_seq, t.swing_leg, t.swing_step_m));
+        if let Some(s) = self.swing_now
+            && now.is_none_or(|n| n.1 != s.1)
+        {
+            self.plans.push(s);
+        }
+        self.swing_now = now;
         if t.tick > 0 {
             let _ = self.wake.record(t.wakeup_latency_ns.max(1));
             let _ = self.compute.record(t.compute_ns.max(1));

@@ -78,6 +78,9 @@ pub struct SimReport {
     /// The controller's heading estimate at the end (its robot state), rad: compare with
     /// `final_yaw_rad`.
     pub heading_estimate_rad: f64,
+    /// Largest difference between a step as it landed (plant truth, landed ankle less the
+    /// standing ankle) and as the controller planned it, m; `None` without steps.
+    pub max_foot_placement_error_m: Option<f64>,
     /// `distance_m` over the simulated time, m/s.
     pub mean_speed_m_s: f64,
     /// Velocity commands the controller clamped to its limits.
@@ -178,6 +181,7 @@ impl SimReport {
             distance_m,
             farthest_from_start_m: farthest_from_start(&m.points),
             heading_estimate_rad: state.heading_rad,
+            max_foot_placement_error_m: m.max_foot_placement_error_m(setup.rate_hz),
             mean_speed_m_s: if truth.sim_time_s > 0.0 {
                 distance_m / truth.sim_time_s
             } else {

@@ -118,6 +118,11 @@ pub struct WalkParams {
     pub stop_speed_m_s: f64,
     /// Gain of the single-support capture-point feedback, 1/s. Default 3.
     pub dcm_gain_per_s: f64,
+    /// Fastest a commanded joint position (of a joint under position control) may move, rad/s:
+    /// a faster change is limited to it and counted. Default 60 (a step of 60 mrad per tick at
+    /// 1 kHz: it spreads the lift-off's switch from the stance posture to the swing path over a
+    /// few ticks and stops any larger jump).
+    pub max_command_rate_rad_s: f64,
     /// The gaits. Default `slow`, `walk` (0.30 m steps at 1.25 Hz, 0.10 m high: 0.375 m/s) and
     /// `fast`; a config's list replaces them.
     #[serde(rename = "gait")]
@@ -133,6 +138,7 @@ impl Default for WalkParams {
             transition_steps: 3,
             stop_speed_m_s: 0.05,
             dcm_gain_per_s: 3.0,
+            max_command_rate_rad_s: 60.0,
             gaits: vec![
                 Gait::new("slow", 1.0, 0.25, 0.05, 0.2, 0.1, 0.05, 0.3),
                 Gait::new("walk", 1.25, 0.2, 0.10, 0.375, 0.15, 0.075, 0.4),
@@ -149,6 +155,7 @@ impl WalkParams {
         f.positive("command_timeout_s", self.command_timeout_s)?;
         f.positive("stop_speed_m_s", self.stop_speed_m_s)?;
         f.non_negative("dcm_gain_per_s", self.dcm_gain_per_s)?;
+        f.positive("max_command_rate_rad_s", self.max_command_rate_rad_s)?;
         if self.gaits.is_empty() || self.gaits.len() > MAX_GAITS {
             return Err(f.error(
                 "gait",

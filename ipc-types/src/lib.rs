@@ -390,6 +390,11 @@ pub struct ControllerTelemetry {
     /// That step as planned now: its landing ankle less the stance ankle, controller's
     /// odometry frame, m (zero with no step in the air).
     pub swing_step_m: [f64; 2],
+    /// The fastest change of a commanded joint position this tick asked for, before the
+    /// controller's bound on it, rad/s.
+    pub command_rate_rad_s: f64,
+    /// Position commands that bound limited since start.
+    pub command_rate_limited: u64,
 }
 
 /// Length of a gait name on the wire, bytes (UTF-8, zero-padded).
@@ -724,7 +729,7 @@ mod tests {
         assert_eq!(align_of::<JointStateSample>(), 8);
         assert_eq!(
             size_of::<ControllerTelemetry>(),
-            16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8 + 8 + 8 + 16
+            16 + 6 * 8 + 5 * 16 + 8 + 8 + 8 + 2 * 16 + 8 + 3 * 8 + 8 + 8 + 8 + 8 + 16 + 16
         );
         assert_eq!(size_of::<VelocityCommand>(), 16 + 24 + 16 + 8);
         assert_eq!(size_of::<CommandAck>(), 16 + 16);

@@ -17,6 +17,9 @@ struct Run {
     seq: u64,
     min_margin_walking: f64,
     steps: u32,
+    /// The fastest change of a commanded position between ticks, over joints under position
+    /// control in both, rad/s (measured on the commands as sent).
+    max_rate: f64,
 }
 
 impl Run {
@@ -34,6 +37,7 @@ impl Run {
             seq: 0,
             min_margin_walking: f64::INFINITY,
             steps: 0,
+            max_rate: 0.0,
         }
     }
 
@@ -68,6 +72,7 @@ impl Run {
             for j in 0..n {
                 (q[j], qd[j], tau[j]) = self.plant.joint_reading(j);
             }
+            let before = self.out.clone();
             let t = self
                 .ctrl
                 .tick(&q, &qd, &tau, DT, &mut self.out)
@@ -76,6 +81,12 @@ impl Run {
                 self.min_margin_walking = self.min_margin_walking.min(t.zmp_margin_m);
             }
             self.steps = t.steps_taken;
+            for (a, b) in before.iter().zip(&self.out) {
+                if a.kp_nm_per_rad > 0.0 && b.kp_nm_per_rad > 0.0 {
+                    let rate = (b.position_rad - a.position_rad).abs() / DT;
+                    self.max_rate = self.max_rate.max(rate);
+                }
+            }
             for j in 0..n {
                 self.plant.set_command(j, self.out[j]);
             }
@@ -116,6 +127,29 @@ fn walks_forward_on_command_and_stops_standing() {
         t.com_vel_m_s[0].hypot(t.com_vel_m_s[1]) < 0.05,
         "still moving: {t:?}"
     );
+    assert!(
+        r.min_margin_walking > 0.0,
+        "the ZMP left the support polygon"
+    );
+}
+
+#[test]
+fn gait_changes_while_walking_keep_commanded_joint_rates_within_the_bound() {
+    // walk → fast → slow → walk, each for 3 s, without stopping: on the commands as sent, no
+    // joint under position control moves faster than `walking.max_command_rate_rad_s`.
+    let mut r = Run::new();
+    let bound = r.ctrl.params().walking.max_command_rate_rad_s;
+    r.run(1.0, None);
+    for gait in ["walk", "fast", "slow", "walk"] {
+        r.run(3.0, Some((0.2, 0.0, gait)));
+    }
+    r.run(3.0, None);
+    assert!(
+        r.max_rate <= bound + 1e-9,
+        "a command moved at {} rad/s (bound {bound})",
+        r.max_rate
+    );
+    assert!(r.steps >= 12, "{} steps", r.steps);
     assert!(
         r.min_margin_walking > 0.0,
         "the ZMP left the support polygon"

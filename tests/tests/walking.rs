@@ -111,6 +111,7 @@ fn pushes_while_walking_are_absorbed_by_the_next_steps() {
 
 #[test]
 fn gait_changes_while_walking_keep_the_speed_and_the_balance() {
+    // (The joint-rate bound across these changes: walk_model.rs, on every command.)
     let file = "walk_gait_change.toml";
     let r = sim_scenario(file, 20.0, &[]);
     walked_safely(&r, file);

@@ -106,6 +106,8 @@ pub fn telemetry_json(t: &ControllerTelemetry) -> Value {
         "mpc_solve_time_us": t.mpc_solve_time_us, "mpc_iterations": t.mpc_iterations,
         "fault": fault_name(t.fault), "fault_id": t.fault, "fault_joint": t.fault_joint,
         "swing_leg": t.swing_leg, "swing_step": xy(t.swing_step_m),
+        "command_rate_rad_s": t.command_rate_rad_s,
+        "command_rate_limited": t.command_rate_limited,
     })
 }
 

@@ -43,6 +43,55 @@ pub fn write(m: &Model, i: &Inputs, out: &mut [JointCommand]) {
     }
 }
 
+/// The position commands of the last tick, for the rate bound.
+#[derive(Debug, Clone, Copy)]
+pub struct RateBound {
+    /// Last commanded position of each joint under position control (kp > 0), rad.
+    last: [Option<f64>; ipc_types::MAX_JOINTS],
+    /// Position commands limited since start.
+    pub limited: u64,
+}
+
+impl Default for RateBound {
+    fn default() -> Self {
+        Self {
+            last: [None; ipc_types::MAX_JOINTS],
+            limited: 0,
+        }
+    }
+}
+
+impl RateBound {
+    /// Forgets the last commands (after a gap: the next tick is not limited).
+    pub fn reset(&mut self) {
+        self.last = [None; ipc_types::MAX_JOINTS];
+    }
+
+    /// Limits each position command of a joint under position control, this tick and last,
+    /// to `max_rad_s` from last tick's; returns the fastest change asked for before limiting,
+    /// rad/s. allocates: no.
+    pub fn apply(&mut self, out: &mut [JointCommand], dt_s: f64, max_rad_s: f64) -> f64 {
+        let mut fastest: f64 = 0.0;
+        let step = max_rad_s * dt_s;
+        for (c, last) in out.iter_mut().zip(self.last.iter_mut()) {
+            if c.kp_nm_per_rad <= 0.0 {
+                *last = None;
+                continue;
+            }
+            if let Some(prev) = *last {
+                let d = c.position_rad - prev;
+                fastest = fastest.max(d.abs() / dt_s);
+                if d.abs() > step {
+                    c.position_rad = prev + step.copysign(d);
+                    self.limited += 1;
+                }
+            }
+            *last = Some(c.position_rad);
+        }
+        fastest
+    }
+}
+
 /// A swing leg: PD to its targets by the swing gains.
 fn swing_leg(m: &Model, leg: Leg, targets: &LegAngles, out: &mut [JointCommand]) {
     let lj = &m.legs[leg as usize];
@@ -176,6 +225,40 @@ mod tests {
             assert_eq!(yaw.position_rad, 0.1);
             assert_eq!(yaw.velocity_rad_s, -0.2);
         }
+    }
+
+    #[test]
+    fn the_rate_bound_limits_a_jump_and_counts_it() {
+        let mut b = RateBound::default();
+        let held = |q: f64| JointCommand {
+            position_rad: q,
+            kp_nm_per_rad: 100.0,
+            ..Default::default()
+        };
+        let mut out = [held(0.0), held(0.5), JointCommand::default()];
+        assert_eq!(
+            b.apply(&mut out, 1e-3, 10.0),
+            0.0,
+            "nothing to compare with yet"
+        );
+        // Joint 0 asks for 2 mrad in a tick (2 rad/s): taken. Joint 1 jumps 0.1 rad (100
+        // rad/s): moved by 10 mrad only. Joint 2 is torque-driven: left alone.
+        let mut out = [held(0.002), held(0.6), JointCommand::default()];
+        out[2].position_rad = 3.0;
+        let fastest = b.apply(&mut out, 1e-3, 10.0);
+        assert!((fastest - 100.0).abs() < 1e-9, "{fastest}");
+        assert_eq!(out[0].position_rad, 0.002);
+        assert!((out[1].position_rad - 0.51).abs() < 1e-12);
+        assert_eq!(out[2].position_rad, 3.0);
+        assert_eq!(b.limited, 1);
+        // Limited again from where it was limited to.
+        let mut out = [held(0.002), held(0.6), JointCommand::default()];
+        b.apply(&mut out, 1e-3, 10.0);
+        assert!((out[1].position_rad - 0.52).abs() < 1e-12);
+        b.reset();
+        let mut out = [held(0.002), held(0.9), JointCommand::default()];
+        b.apply(&mut out, 1e-3, 10.0);
+        assert_eq!(out[1].position_rad, 0.9, "after a reset nothing is limited");
     }
 
     #[test]

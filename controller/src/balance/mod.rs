@@ -257,6 +257,10 @@ pub struct BalanceController {
     walk: walking::WalkState,
     /// The CoP the last tick commanded, world, m.
     last_p_des: [f64; 2],
+    /// The bound on commanded joint rates.
+    rate_bound: command::RateBound,
+    /// The fastest commanded joint rate this tick asked for, before the bound, rad/s.
+    command_rate_rad_s: f64,
 }
 
 /// What the last tick estimated, for the MPC problem.
@@ -346,6 +350,8 @@ impl BalanceController {
             mpc_state: MpcState::default(),
             walk: walking::WalkState::new(&params.walking, &gaits),
             last_p_des: [0.0; 2],
+            rate_bound: command::RateBound::default(),
+            command_rate_rad_s: 0.0,
         })
     }
 
@@ -415,6 +421,7 @@ impl BalanceController {
         self.filter.reset();
         self.observer_primed = false;
         self.commanded_share = None;
+        self.rate_bound.reset();
     }
 
     /// One control tick from a hal sample: copies positions, velocities and torques out of it
@@ -486,6 +493,8 @@ impl BalanceController {
                 feet_w: &feet_w,
                 feet_yaw_w: &feet_yaw_w,
                 heading_rad: heading_ref,
+                walking: self.walk.active
+                    || matches!(self.support, Support::Shift { walk: true, .. }),
             },
             com,
             contact,
@@ -512,6 +521,15 @@ impl BalanceController {
         self.commanded_share =
             (contact == [true, true]).then_some(cop.loads_n[0] / self.model.weight_n);
         let (support, swing_angles) = self.plan_swing(support, &est, &cop, &kin);
+        // A foot that landed this tick had no stance posture yet (it was in the air when the
+        // postures were solved): it holds the angles it landed with until the next tick.
+        let mut stance = stance;
+        for leg in Leg::BOTH {
+            let i = leg as usize;
+            if support.contact()[i] && !contact[i] {
+                stance[i] = self.model.estimator.leg_angles(q, leg);
+            }
+        }
         command::write(
             &self.model,
             &command::Inputs {
@@ -525,6 +543,9 @@ impl BalanceController {
             },
             out,
         );
+        let n = self.model.joint_count;
+        let max_rate = self.model.params.walking.max_command_rate_rad_s;
+        self.command_rate_rad_s = self.rate_bound.apply(&mut out[..n], dt_s, max_rate);
 
         // The MPC's next problem is built from this state when the loop asks for it.
         self.mpc_state = MpcState {
@@ -629,6 +650,8 @@ impl BalanceController {
             used_plan: cop.used_plan,
             plan_fallback: cop.plan_fallback,
             walk: self.walk_telemetry(kin),
+            command_rate_rad_s: self.command_rate_rad_s,
+            command_rate_limited: self.rate_bound.limited,
             swing_step: match self.support {
                 Support::Swing(s) if !s.lift => {
                     let a = self.feet_w[other(s.leg) as usize];

@@ -2,7 +2,8 @@
 //! holds the posture of an upright pelvis over the rest CoM (or, when it cannot reach that, as
 //! after a push, over the current CoM); in single support the stance leg holds the current CoM's
 //! posture (its torques do not move a LIPM body; the ankle's do). A double-support leg that
-//! reaches neither is an error, and the tick then changes nothing.
+//! reaches neither is an error, and the tick then changes nothing. Walking (and in the weight
+//! shift that starts a walk), every stance leg holds the current CoM's posture.
 //!
 //! The pelvis is held at the heading reference `ψ_d`: each stance foot keeps its world heading
 //! `φ`, so its hip yaw target is `φ − ψ_d`, and the leg's other joints are solved for the
@@ -25,6 +26,9 @@ pub struct Pose<'a> {
     pub feet_yaw_w: &'a [f64; 2],
     /// The heading reference ψ_d, rad.
     pub heading_rad: f64,
+    /// Walking: every stance leg holds the current CoM's posture (the CoM passes through
+    /// double support; the rest point between the feet is not where it is going).
+    pub walking: bool,
 }
 
 /// Joint targets of each stance leg, chain order (zeros for a leg in the air). allocates: no.
@@ -40,6 +44,7 @@ pub fn stance_targets(
         feet_w,
         feet_yaw_w,
         heading_rad,
+        walking,
     } = *pose;
     let rest_com_rel = |rest: [f64; 2], foot: [f64; 2]| {
         Vector3::new(foot[0] - rest[0], foot[1] - rest[1], -m.com_height_m)
@@ -61,7 +66,7 @@ pub fn stance_targets(
                 feet_yaw_w[i] - heading_rad,
             )
         };
-        targets[i] = if contact == [true, true] {
+        targets[i] = if contact == [true, true] && !walking {
             at(double_rest)
                 .or_else(|_| at(com))
                 .map_err(|_| TickError::RestPostureUnreachable { leg })?
@@ -91,6 +96,7 @@ mod tests {
             feet_w: &feet,
             feet_yaw_w: &yaw,
             heading_rad: 0.0,
+            walking: false,
         };
         let t = stance_targets(&ctrl.model, &pose, com, [true, true], &q).unwrap();
         for leg in Leg::BOTH {
@@ -119,6 +125,7 @@ mod tests {
             feet_w: &feet,
             feet_yaw_w: &yaw,
             heading_rad: 0.0,
+            walking: false,
         };
         let e = stance_targets(&ctrl.model, &pose, com, [true, true], &q).unwrap_err();
         assert_eq!(e, TickError::RestPostureUnreachable { leg: Leg::Left });

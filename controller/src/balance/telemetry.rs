@@ -40,6 +40,11 @@ pub struct BalanceTelemetry {
     pub plan_fallback: bool,
     /// Walking and the feet.
     pub walk: WalkTelemetry,
+    /// The fastest change of a commanded joint position this tick asked for (before the
+    /// bound `walking.max_command_rate_rad_s`), rad/s.
+    pub command_rate_rad_s: f64,
+    /// Position commands the bound limited since start.
+    pub command_rate_limited: u64,
     /// The step in the air (not a scripted lift) and its planned landing less the stance
     /// ankle, m.
     pub swing_step: Option<(keel_robot::Leg, [f64; 2])>,
@@ -93,6 +98,8 @@ impl BalanceTelemetry {
         t.observer_force_n = self.observer_force_n;
         t.phase = self.phase as u32;
         t.steps_taken = self.steps_taken;
+        t.command_rate_rad_s = self.command_rate_rad_s;
+        t.command_rate_limited = self.command_rate_limited;
         (t.swing_leg, t.swing_step_m) = match self.swing_step {
             Some((leg, d)) => (leg as u32 + 1, d),
             None => (0, [0.0; 2]),

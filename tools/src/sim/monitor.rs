@@ -181,6 +181,8 @@ pub struct Monitor {
     plans: Vec<(u64, u32, [f64; 2])>,
     /// The step in the air at the last telemetry sample.
     swing_now: Option<(u64, u32, [f64; 2])>,
+    /// The fastest commanded joint rate any tick asked for, rad/s.
+    pub max_command_rate_rad_s: f64,
     wake: Histogram<u64>,
     compute: Histogram<u64>,
     mpc: Histogram<u64>,
@@ -247,6 +249,7 @@ impl Monitor {
             landings: Vec::new(),
             plans: Vec::new(),
             swing_now: None,
+            max_command_rate_rad_s: 0.0,
             wake: histogram(),
             compute: histogram(),
             mpc: histogram(),
@@ -369,6 +372,7 @@ impl Monitor {
             self.plans.push(s);
         }
         self.swing_now = now;
+        self.max_command_rate_rad_s = self.max_command_rate_rad_s.max(t.command_rate_rad_s);
         if t.tick > 0 {
             let _ = self.wake.record(t.wakeup_latency_ns.max(1));
             let _ = self.compute.record(t.compute_ns.max(1));

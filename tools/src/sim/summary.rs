@@ -81,6 +81,11 @@ pub struct SimReport {
     /// Largest difference between a step as it landed (plant truth, landed ankle less the
     /// standing ankle) and as the controller planned it, m; `None` without steps.
     pub max_foot_placement_error_m: Option<f64>,
+    /// The fastest change of a commanded joint position any tick asked for, before the
+    /// controller's bound (`walking.max_command_rate_rad_s`), rad/s.
+    pub max_command_rate_rad_s: f64,
+    /// Position commands that bound limited.
+    pub command_rate_limited: u64,
     /// `distance_m` over the simulated time, m/s.
     pub mean_speed_m_s: f64,
     /// Velocity commands the controller clamped to its limits.
@@ -182,6 +187,8 @@ impl SimReport {
             farthest_from_start_m: farthest_from_start(&m.points),
             heading_estimate_rad: state.heading_rad,
             max_foot_placement_error_m: m.max_foot_placement_error_m(setup.rate_hz),
+            max_command_rate_rad_s: m.max_command_rate_rad_s,
+            command_rate_limited: tel.command_rate_limited,
             mean_speed_m_s: if truth.sim_time_s > 0.0 {
                 distance_m / truth.sim_time_s
             } else {

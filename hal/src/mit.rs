@@ -341,8 +341,8 @@ fn finite_or_zero(x: f64) -> f64 {
 
 /// Encodes a driver's reply to host id `host_id` (the simulator's driver side).
 ///
-/// Byte 0 motor id, bytes 1-2 position (16 bits), byte 3 v[11:4], byte 4 v[3:0] t[11:8], byte 5
-/// t[7:0], then up to two `vendor` bytes (CubeMars: temperature, error code) as `reply_bytes`
+/// Byte 0 motor id, bytes 1-2 position (16 bits), byte 3 `v[11:4]`, byte 4 `v[3:0] t[11:8]`,
+/// byte 5 `t[7:0]`, then up to two `vendor` bytes (CubeMars: temperature, error code) as `reply_bytes`
 /// (clamped to 6..=8) allows. Values are clamped to the ranges, and non-finite ones encode as 0,
 /// as a driver reports a sensor it cannot read rather than refusing to reply.
 ///

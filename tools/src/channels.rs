@@ -319,7 +319,7 @@ pub struct Sampler {
 
 impl Sampler {
     /// A sampler of `att`, and of the SocketCAN interfaces `socketcan` (`(bus, interface)`,
-    /// read with raw sockets; their buses follow `att`'s emulated ones in [`Sampler::buses`]).
+    /// read with raw sockets; their buses follow `att`'s emulated ones in `Sampler::buses`).
     pub fn new(
         att: Attached,
         socketcan: &[(String, String)],

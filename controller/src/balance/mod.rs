@@ -3,19 +3,19 @@
 //!
 //! A tick is a pipeline of stages, each a module with its own tests, handing typed values on:
 //!
-//! 1. [`estimate`]: the joint readings are checked; leg kinematics (levelled by the sole
+//! 1. `estimate`: the joint readings are checked; leg kinematics (levelled by the sole
 //!    normals), odometry of the feet, the CoM, its velocity, the ZMP the measured ankle torques
-//!    produced, the disturbance observer's force and the capture point → [`estimate::Estimate`];
-//! 2. [`posture`]: the stance legs' joint targets for an upright pelvis over the rest CoM (this
+//!    produced, the disturbance observer's force and the capture point → `estimate::Estimate`;
+//! 2. `posture`: the stance legs' joint targets for an upright pelvis over the rest CoM (this
 //!    can fail, and nothing has changed before it);
-//! 3. [`phase`]: the support-phase machine (double support, weight shift, a swing) and its
+//! 3. `phase`: the support-phase machine (double support, weight shift, a swing) and its
 //!    triggers: a capture step when the capture point nears the polygon's edge, a foot that left
-//!    the ground or a leg stretched beyond reach, a scripted lift; touchdown → [`phase::Support`];
-//! 4. [`law`]: the reference (rest point, MPC plan, lift target) and the LQR, observer and
-//!    sliding-mode terms → the desired CoP and how the feet share the weight → [`law::CopCommand`];
-//! 5. [`swing`]: the swing foot's foothold (re-planned from the predicted capture point) and its
+//!    the ground or a leg stretched beyond reach, a scripted lift; touchdown → `phase::Support`;
+//! 4. `law`: the reference (rest point, MPC plan, lift target) and the LQR, observer and
+//!    sliding-mode terms → the desired CoP and how the feet share the weight → `law::CopCommand`;
+//! 5. `swing`: the swing foot's foothold (re-planned from the predicted capture point) and its
 //!    minimum-jerk path by inverse kinematics;
-//! 6. [`command`]: the joint commands: stance PD, knee feed-forward for each leg's load, ankle
+//! 6. `command`: the joint commands: stance PD, knee feed-forward for each leg's load, ankle
 //!    torques for the CoP; swing PD;
 //! 7. [`telemetry`].
 //!

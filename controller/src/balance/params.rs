@@ -17,7 +17,7 @@ use serde::Deserialize;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum VelocitySource {
-    /// The [`VelocityFilter`] on the FK CoM position (default).
+    /// The [`crate::estimator::VelocityFilter`] on the FK CoM position (default).
     Filter,
     /// The measured joint velocities through the FK Jacobian (no filter lag, but the encoder
     /// velocity noise passes through unfiltered).

@@ -3,6 +3,7 @@
 pub mod balance;
 pub mod cart_table;
 pub mod estimator;
+pub mod events;
 pub mod gains;
 pub mod kinematics;
 pub mod lipm;

@@ -48,6 +48,9 @@ pub enum RunError {
     /// The MPC or the command thread could not be started.
     #[error("starting a thread: {0}")]
     Thread(std::io::Error),
+    /// `[controller.realtime] required = true` and the real-time settings were refused.
+    #[error(transparent)]
+    Realtime(#[from] keel_daemon::RealtimeError),
 }
 
 /// A problem handed to the MPC thread.
@@ -87,6 +90,8 @@ pub struct MpcLink {
     decimation: u64,
     next_seq: u64,
     last_reply_seq: u64,
+    /// Replies to requests before this one belong to a controller since re-armed: not used.
+    first_valid_seq: u64,
     /// The MPC thread, woken after each request.
     worker: Option<std::thread::Thread>,
 }
@@ -122,6 +127,7 @@ pub fn mpc_link(
             decimation,
             next_seq: 1,
             last_reply_seq: 0,
+            first_valid_seq: 0,
             worker: None,
         },
         MpcWorker {
@@ -194,8 +200,18 @@ impl MpcLink {
 pub struct Tick {
     mpc: Option<MpcLink>,
     ctrl: BalanceController,
+    /// What a re-armed controller is built from.
+    robot: RobotConfig,
+    params: BalanceParams,
     joint_count: usize,
     stale_limit: u32,
+    hal_lost_limit: u32,
+    /// No joint state for `hal_lost_limit` ticks: not commanding, waiting for a hal.
+    hal_lost: bool,
+    /// The balance state belongs to the hal that was lost: [`Tick::rearm`] before resuming.
+    needs_rearm: bool,
+    /// Times a hal answered again after being lost.
+    hal_returns: u64,
     period_s: f64,
     last_state_seq: u64,
     ticks_since_state: u32,
@@ -268,8 +284,14 @@ impl Tick {
         Ok(Self {
             mpc: None,
             ctrl: BalanceController::new(robot, params)?,
+            robot: robot.clone(),
+            params: params.clone(),
             joint_count: n,
             stale_limit: params.stale_ticks,
+            hal_lost_limit: params.hal_lost_ticks,
+            hal_lost: false,
+            needs_rearm: false,
+            hal_returns: 0,
             period_s: 1.0 / params.rate_hz,
             last_state_seq: 0,
             ticks_since_state: 0,
@@ -314,9 +336,25 @@ impl Tick {
         let n = self.joint_count;
         let mut stale_joints = false;
         let fresh = match state {
-            Some(s) if s.header.seq != self.last_state_seq && s.joint_count as usize == n => {
+            Some(s) if s.header.seq < self.last_state_seq && !self.hal_lost && self.started => {
+                // The sequence restarted: a new hal, without a gap long enough to be noticed.
+                // Its joints are not the ones the balance state was built on: start afresh.
+                self.last_state_seq = s.header.seq;
+                self.hal_lost = true;
+                self.needs_rearm = true;
+                false
+            }
+            Some(s)
+                if s.header.seq != self.last_state_seq
+                    && s.joint_count as usize == n
+                    && !self.needs_rearm =>
+            {
                 self.last_state_seq = s.header.seq;
                 self.ticks_since_state = 0;
+                if self.hal_lost {
+                    self.hal_lost = false;
+                    self.hal_returns += 1;
+                }
                 let all_fresh = s.joints[..n]
                     .iter()
                     .all(|j| j.status() == JointStatus::Fresh);
@@ -355,7 +393,7 @@ impl Tick {
                         self.telemetry.mpc_solve_time_us = reply.wall_ns as f64 / 1e3;
                         self.telemetry.mpc_iterations = reply.plan.iterations;
                     }
-                    Some(&reply.plan)
+                    (reply.seq >= link.first_valid_seq).then_some(&reply.plan)
                 }
                 None => None,
             };
@@ -403,6 +441,15 @@ impl Tick {
                     self.telemetry.fault_joint = joint;
                 }
             }
+        } else if self.hal_lost {
+            self.telemetry.mode = ControllerMode::HalLost as u32;
+        } else if self.started && self.ticks_since_state >= self.hal_lost_limit {
+            // The hal is gone. Stop commanding: a new hal must not find a held command of ours
+            // as its first fresh one; and re-arm, so that balance starts afresh from the
+            // joints a new hal measures, never from this hal's last state.
+            self.hal_lost = true;
+            self.needs_rearm = true;
+            self.telemetry.mode = ControllerMode::HalLost as u32;
         } else if self.started {
             // Stale joints, or no new state for `stale_ticks` ticks: keep sending the last
             // command unchanged and say so; never compute on old data. (A tick that merely
@@ -416,7 +463,43 @@ impl Tick {
         }
         self.command.state_seq = self.last_state_seq;
         self.state.mode = self.telemetry.mode;
-        self.started && ControllerMode::from_u32(self.telemetry.mode) != ControllerMode::Fault
+        self.started
+            && !self.hal_lost
+            && ControllerMode::from_u32(self.telemetry.mode) != ControllerMode::Fault
+    }
+
+    /// Whether the hal was lost and the balance state must be rebuilt ([`Tick::rearm`]) before
+    /// a new hal's states are taken.
+    pub fn needs_rearm(&self) -> bool {
+        self.needs_rearm
+    }
+
+    /// Rebuilds the balance controller as at start, so that a hal that answers again is
+    /// balanced from its measured joints with no estimate, observer force or plan of before.
+    /// Allocates: call it outside the tick, while no hal is there to command (the loop does,
+    /// after a tick that declared the hal lost).
+    pub fn rearm(&mut self) -> Result<(), crate::balance::BalanceError> {
+        self.ctrl = BalanceController::new(&self.robot, &self.params)?;
+        self.started = false;
+        self.q = [0.0; MAX_JOINTS];
+        self.qd = [0.0; MAX_JOINTS];
+        self.tau = [0.0; MAX_JOINTS];
+        self.command.joints = Default::default();
+        if let Some(link) = self.mpc.as_mut() {
+            link.first_valid_seq = link.next_seq;
+        }
+        self.needs_rearm = false;
+        Ok(())
+    }
+
+    /// Whether the hal is lost (no joint state for `hal_lost_ticks`).
+    pub fn hal_lost(&self) -> bool {
+        self.hal_lost
+    }
+
+    /// Times a hal answered again after being lost.
+    pub fn hal_returns(&self) -> u64 {
+        self.hal_returns
     }
 
     /// Sequence number of the last joint-state sample taken.
@@ -444,6 +527,13 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     let state_event = svc::listener(&node, svc::JOINT_STATE_EVENT)?;
     let commands = svc::BoardWriter::<JointCommandSample>::open(&node, svc::JOINT_COMMAND)?;
     let command_event = svc::notifier(&node, svc::JOINT_COMMAND_EVENT)?;
+    if commands.slot() > 0 {
+        tracing::warn!(
+            "controller: `{}`: writer slot {} (earlier controller(s) died holding the slots below)",
+            svc::JOINT_COMMAND,
+            commands.slot()
+        );
+    }
     let telemetry = ShmRing::<ControllerTelemetry>::open(
         &opts.instance,
         svc::TELEMETRY_RING,
@@ -498,7 +588,19 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
         tick.attach_mpc(link);
         worker_thread = Some(handle);
     }
-    let _rt = keel_daemon::apply_realtime("keel-controller", &params.realtime);
+    let health = keel_daemon::supervisor::Health::new();
+    let supervisor = keel_daemon::supervisor::Supervisor::spawn(
+        "keel-controller",
+        health.clone(),
+        {
+            let (instance, ticks) = (opts.instance.clone(), params.hal_lost_ticks);
+            move || crate::events::ControllerWatch::new(&instance, ticks)
+        },
+        keel_daemon::supervisor::SupervisorConfig::default(),
+    )
+    .map_err(RunError::Thread)?;
+    let rt = keel_daemon::apply_realtime("keel-controller", &params.realtime);
+    rt.check("keel-controller", &params.realtime)?;
     let period = (1e9 / params.rate_hz).round() as u64;
     let mut deadline = ipc_types::monotonic_ns() + period;
     let mut seq = 0u64;
@@ -532,6 +634,16 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             break;
         }
         let publish = tick.step(Some(&state));
+        health.progress(tick.telemetry_mut().tick);
+        if tick.last_state_seq() != 0 {
+            // The first joint state arrived: ready for systemd.
+            health.set_ready();
+        }
+        if tick.needs_rearm() {
+            // The hal is gone: nothing to command until one answers again, so this tick can
+            // afford to rebuild the balance state (it allocates) for that hal.
+            tick.rearm()?;
+        }
         if opts.clock == Clock::Lockstep
             && let Some(link) = tick.mpc_mut()
         {
@@ -584,6 +696,7 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
         timer.end_cycle(&timing_ring, false);
     }
     timer.end_cycle(&timing_ring, true);
+    supervisor.stop();
     tracing::info!("controller: termination requested, stopping");
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(h) = worker_thread {
@@ -696,6 +809,69 @@ mod tests {
             "a sane state resumes balancing"
         );
         assert_eq!(t.telemetry_mut().fault, 0);
+    }
+
+    #[test]
+    fn a_silent_hal_is_lost_and_a_new_one_is_balanced_afresh_from_its_joints() {
+        let (r, mut t) = tick();
+        // Balance a while on a leaning posture, so that estimates and filters hold state.
+        let mut seq = 0;
+        for k in 0..200 {
+            seq += 1;
+            let mut s = standing(&r, seq);
+            s.joints[2].position_rad += 0.0002 * k as f64;
+            assert!(t.step(Some(&s)));
+        }
+        let limit = BalanceParams::from_robot(&r).unwrap().hal_lost_ticks;
+        let last = standing(&r, seq);
+        let mut published_while_silent = 0;
+        for _ in 0..limit + 5 {
+            published_while_silent += u32::from(t.step(Some(&last)));
+        }
+        assert_eq!(mode(&mut t), ControllerMode::HalLost);
+        assert!(t.hal_lost() && t.needs_rearm());
+        assert!(
+            published_while_silent < limit,
+            "it stops commanding once the hal is lost"
+        );
+        assert!(!t.step(None), "no command while the hal is lost");
+        t.rearm().unwrap();
+        assert_eq!(
+            mode(&mut t),
+            ControllerMode::HalLost,
+            "re-arming does not resume"
+        );
+        // A new hal: its sequence restarts, its joints are what they are now.
+        let new_hal = standing(&r, 1);
+        assert!(
+            t.step(Some(&new_hal)),
+            "a new hal's state resumes commanding"
+        );
+        assert_eq!(mode(&mut t), ControllerMode::Balancing);
+        assert_eq!(t.hal_returns(), 1);
+        let (_, mut fresh) = tick();
+        assert!(fresh.step(Some(&new_hal)));
+        assert_eq!(
+            t.command(1, 0).joints,
+            fresh.command(1, 0).joints,
+            "the first command for a new hal is that of a controller started on its joints"
+        );
+    }
+
+    #[test]
+    fn a_restarted_hal_sequence_rearms_even_without_a_gap() {
+        let (r, mut t) = tick();
+        for seq in 100..110 {
+            assert!(t.step(Some(&standing(&r, seq))));
+        }
+        assert!(
+            !t.step(Some(&standing(&r, 1))),
+            "sequence went back: not acted on"
+        );
+        assert!(t.needs_rearm());
+        t.rearm().unwrap();
+        assert!(t.step(Some(&standing(&r, 2))));
+        assert_eq!(mode(&mut t), ControllerMode::Balancing);
     }
 
     #[test]

@@ -18,6 +18,14 @@ pub struct HalConfig {
     pub watchdog_ticks: u32,
     /// Damping gain commanded by the watchdog and at shutdown, N·m·s/rad (default 2.0).
     pub damping_kd_nm_s_per_rad: f64,
+    /// What the watchdog commands once the controller went silent: `damping` (default) or
+    /// `hold` (the last measured pose at `hold_kp_nm_per_rad` for `hold_s`, then damping).
+    pub on_controller_loss: crate::absence::ControllerLoss,
+    /// Stiffness of a hold, N·m/rad, every joint (default 300; must not exceed any joint's
+    /// motor kp range).
+    pub hold_kp_nm_per_rad: f64,
+    /// Longest hold, s (default 2; at most 30): long enough for a controller restart.
+    pub hold_s: f64,
     /// How long start-up waits for each motor's reply to "enter motor mode", ms (default 50).
     pub startup_reply_timeout_ms: f64,
     /// Start-up attempts per motor before giving up (default 5).
@@ -38,6 +46,9 @@ impl Default for HalConfig {
             reply_deadline_fraction: 0.9,
             watchdog_ticks: 3,
             damping_kd_nm_s_per_rad: 2.0,
+            on_controller_loss: crate::absence::ControllerLoss::Damping,
+            hold_kp_nm_per_rad: 300.0,
+            hold_s: 2.0,
             startup_reply_timeout_ms: 50.0,
             startup_attempts: 5,
             lockstep_timeout_ms: 10_000.0,
@@ -45,6 +56,7 @@ impl Default for HalConfig {
                 fifo_priority: 80,
                 lock_memory: true,
                 cpu: None,
+                required: false,
             },
         }
     }
@@ -99,6 +111,28 @@ impl HalConfig {
                 ));
             }
         }
+        if !(c.hold_s.is_finite() && c.hold_s > 0.0 && c.hold_s <= 30.0) {
+            return Err(err(
+                "hold_s",
+                format!("must be in (0, 30] s, got {}", c.hold_s),
+            ));
+        }
+        if !(c.hold_kp_nm_per_rad.is_finite() && c.hold_kp_nm_per_rad >= 0.0) {
+            return Err(err("hold_kp_nm_per_rad", "must be ≥ 0".into()));
+        }
+        if let Some(j) = robot
+            .joints
+            .iter()
+            .find(|j| c.hold_kp_nm_per_rad > j.motor.kp_max_nm_per_rad)
+        {
+            return Err(err(
+                "hold_kp_nm_per_rad",
+                format!(
+                    "{} exceeds joint `{}`'s motor kp range {}",
+                    c.hold_kp_nm_per_rad, j.name, j.motor.kp_max_nm_per_rad
+                ),
+            ));
+        }
         if c.damping_kd_nm_s_per_rad.is_nan() || c.damping_kd_nm_s_per_rad <= 0.0 {
             return Err(err("damping_kd_nm_s_per_rad", "must be > 0".into()));
         }
@@ -112,6 +146,14 @@ impl HalConfig {
             return Err(err("lockstep_timeout_ms", "must be > 0".into()));
         }
         Ok(c)
+    }
+
+    /// Cycles of the longest hold.
+    pub fn hold_cycles(&self) -> u32 {
+        match self.on_controller_loss {
+            crate::absence::ControllerLoss::Damping => 0,
+            crate::absence::ControllerLoss::Hold => (self.hold_s * self.rate_hz).round() as u32,
+        }
     }
 
     /// Cycle period, ns.
@@ -128,6 +170,29 @@ mod tests {
         let text = keel_robot::REFERENCE_ROBOT_TOML
             .replace("[hal]\nrate_hz = 1000.0", &format!("[hal]\n{hal}"));
         RobotConfig::from_toml(&text, "t.toml").unwrap()
+    }
+
+    #[test]
+    fn hold_settings_are_parsed_and_checked_naming_the_field() {
+        let c = HalConfig::from_robot(&robot_with_hal(
+            "rate_hz = 1000.0\non_controller_loss = \"hold\"\nhold_s = 1.5",
+        ))
+        .unwrap();
+        assert_eq!(c.hold_cycles(), 1500);
+        assert_eq!(HalConfig::default().hold_cycles(), 0, "damping by default");
+        for (bad, field) in [
+            ("on_controller_loss = \"limp\"", "on_controller_loss"),
+            ("hold_s = 0.0", "hal.hold_s"),
+            ("hold_kp_nm_per_rad = 9000.0", "hal.hold_kp_nm_per_rad"),
+        ] {
+            let robot = RobotConfig::from_toml(
+                &keel_robot::REFERENCE_ROBOT_TOML.replace("[hal]\n", &format!("[hal]\n{bad}\n")),
+                "t.toml",
+            )
+            .unwrap();
+            let e = HalConfig::from_robot(&robot).unwrap_err().to_string();
+            assert!(e.contains(field), "{bad}: {e}");
+        }
     }
 
     #[test]

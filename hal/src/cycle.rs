@@ -113,6 +113,8 @@ pub struct Hal<B: CanBus> {
     silent_cycles: [u32; MAX_JOINTS],
     /// A joint is lost: every joint is damped until all answer again.
     joint_lost: bool,
+    /// Holding the last measured pose while the controller is silent (`on_controller_loss`).
+    hold: crate::absence::Hold,
     counters: HalCounters,
     seq: u64,
     /// What [`Hal::send_cycle`] leaves for [`Hal::finish_cycle`].
@@ -159,6 +161,11 @@ impl<B: CanBus> Hal<B> {
             ever_replied: [false; MAX_JOINTS],
             silent_cycles: [0; MAX_JOINTS],
             joint_lost: false,
+            hold: crate::absence::Hold::new(
+                cfg.hold_kp_nm_per_rad,
+                cfg.damping_kd_nm_s_per_rad,
+                cfg.hold_cycles(),
+            ),
             counters: HalCounters::default(),
             seq: 0,
             cycle_flags: 0,
@@ -281,24 +288,41 @@ impl<B: CanBus> Hal<B> {
             self.last_command = Some(*c);
             self.missed = 0;
             self.damping = false;
+            self.hold.cancel();
         } else {
             self.missed = self.missed.saturating_add(1);
             if !self.damping && self.missed >= self.watchdog_ticks {
                 self.damping = true;
                 self.counters.watchdog_trips += 1;
+                let mut pose = [0.0; MAX_JOINTS];
+                for (p, j) in pose.iter_mut().zip(&self.state.joints[..n]) {
+                    *p = j.position_rad;
+                }
+                self.hold.start(&pose[..n]);
             }
         }
         let mut flags = 0;
         // Safety rule: with a joint lost (e.g. its bus down) the robot cannot be controlled, so
-        // every other joint is damped too, until all answer again.
-        let damp = self.damping || self.joint_lost;
+        // every other joint is damped too, until all answer again; a hold ends there.
+        if self.joint_lost {
+            self.hold.cancel();
+        }
+        let holding = self.damping && self.hold.tick();
+        let damp = (self.damping || self.joint_lost) && !holding;
         self.cycle_command_seq = match (&self.last_command, damp) {
             (Some(c), false) => c.header.seq,
             _ => 0,
         };
         let mut sent = 0;
         for i in 0..n {
-            let js = if damp {
+            let js = if holding {
+                match safety::limit_command(&self.hold.command(i), &self.limits[i]) {
+                    Limited::Clean(c) | Limited::Clamped(c) => c,
+                    Limited::NonFinite => {
+                        safety::damping(self.damping_kd, self.state.joints[i].position_rad)
+                    }
+                }
+            } else if damp {
                 safety::damping(self.damping_kd, self.state.joints[i].position_rad)
             } else {
                 // Not damping implies a command was received.
@@ -325,6 +349,9 @@ impl<B: CanBus> Hal<B> {
         self.buses.flush();
         if damp {
             flags |= hal_flags::DAMPING;
+        }
+        if holding {
+            flags |= hal_flags::HOLDING;
         }
         if self.joint_lost {
             flags |= hal_flags::JOINT_LOST;
@@ -558,6 +585,10 @@ mod tests {
     }
 
     fn hal(robot: &RobotConfig, silent: &[&str]) -> Hal<FakeBus> {
+        hal_with(robot, silent, &HalConfig::default())
+    }
+
+    fn hal_with(robot: &RobotConfig, silent: &[&str], cfg: &HalConfig) -> Hal<FakeBus> {
         let map = MotorMap::new(robot);
         let buses = (0..robot.buses.len())
             .map(|b| FakeBus {
@@ -586,7 +617,7 @@ mod tests {
                 inject: Vec::new(),
             })
             .collect();
-        Hal::new(robot, &HalConfig::default(), BusSet::new(buses)).unwrap()
+        Hal::new(robot, cfg, BusSet::new(buses)).unwrap()
     }
 
     fn command(robot: &RobotConfig, seq: u64, kp: f64) -> JointCommandSample {
@@ -893,5 +924,57 @@ mod tests {
                     .all(|f| mit::parse_special(f) == Some(Special::ExitMotorMode))
             );
         }
+    }
+
+    #[test]
+    fn with_hold_a_silent_controller_gets_the_measured_pose_held_then_damping() {
+        let r = RobotConfig::reference();
+        let cfg = HalConfig {
+            on_controller_loss: crate::absence::ControllerLoss::Hold,
+            hold_s: 0.005,
+            ..HalConfig::default()
+        };
+        let mut h = hal_with(&r, &[], &cfg);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        let measured: Vec<f64> = h.state().joints[..r.joints.len()]
+            .iter()
+            .map(|j| j.position_rad)
+            .collect();
+        for _ in 0..2 {
+            h.cycle(None, soon());
+        }
+        // The watchdog trips on the third missed cycle: 5 cycles of hold, then damping.
+        for k in 0..5 {
+            let s = *h.cycle(None, soon());
+            assert_eq!(
+                s.hal_flags & (hal_flags::HOLDING | hal_flags::DAMPING),
+                hal_flags::HOLDING,
+                "hold cycle {k}"
+            );
+            for (j, q) in measured.iter().enumerate() {
+                let m = decode_last(&mut h, &r, j);
+                let kp = cfg
+                    .hold_kp_nm_per_rad
+                    .min(r.joints[j].motor.kp_max_nm_per_rad);
+                assert!((m.kp_nm_per_rad - kp).abs() < 0.2, "joint {j}: {m:?}");
+                assert!(m.torque_nm.abs() < 0.1, "joint {j}: {m:?}");
+                // The frame is in motor space: back to joint space through the map.
+                let joint_q =
+                    r.joints[j].direction * (m.position_rad - r.joints[j].zero_offset_rad);
+                assert!(
+                    (joint_q - q).abs() < 1e-3,
+                    "joint {j}: holds {joint_q}, measured {q}"
+                );
+            }
+        }
+        let s = *h.cycle(None, soon());
+        assert_eq!(
+            s.hal_flags & (hal_flags::HOLDING | hal_flags::DAMPING),
+            hal_flags::DAMPING,
+            "the hold is bounded"
+        );
+        assert_eq!(decode_last(&mut h, &r, 0).kp_nm_per_rad, 0.0);
+        assert_eq!(s.counters.watchdog_trips, 1);
     }
 }

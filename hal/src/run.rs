@@ -18,6 +18,7 @@ use ipc_types::{
 };
 use keel_robot::RobotConfig;
 
+use keel_daemon::supervisor::{Health, Supervisor, SupervisorConfig};
 pub use keel_daemon::{Clock, Options};
 
 /// Error of [`run`].
@@ -41,6 +42,12 @@ pub enum RunError {
     /// The telemetry ring.
     #[error(transparent)]
     Ring(#[from] ipc_types::ring::RingError),
+    /// The supervisor thread could not be started.
+    #[error("starting the supervisor thread: {0}")]
+    Thread(std::io::Error),
+    /// `[hal.realtime] required = true` and the real-time settings were refused.
+    #[error(transparent)]
+    Realtime(#[from] keel_daemon::RealtimeError),
 }
 
 /// Runs the hal until a termination signal. Returns after damping and leaving motor mode.
@@ -80,7 +87,25 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             svc::HAL_TELEMETRY_RING,
             svc::STREAM_CAPACITY,
         )?,
+        health: Health::new(),
     };
+    let supervisor = Supervisor::spawn(
+        "keel-hal",
+        ports.health.clone(),
+        {
+            let (robot, instance) = (robot.clone(), opts.instance.clone());
+            move || crate::events::HalWatch::new(&robot, &instance)
+        },
+        SupervisorConfig::default(),
+    )
+    .map_err(RunError::Thread)?;
+    if ports.states.slot() > 0 {
+        tracing::warn!(
+            "hal: `{}`: writer slot {} (earlier hal(s) died holding the slots below)",
+            svc::JOINT_STATE,
+            ports.states.slot()
+        );
+    }
     let mut timer = HalTimer::open(&opts.instance)?;
     let lockstep_timeout = (cfg.lockstep_timeout_ms * 1e6) as u64;
     let mut handoff = match opts.clock {
@@ -101,14 +126,18 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     }
     tracing::info!("hal: all {} motors in motor mode", robot.joints.len());
 
-    let _rt = keel_daemon::apply_realtime("keel-hal", &cfg.realtime);
+    let rt = keel_daemon::apply_realtime("keel-hal", &cfg.realtime);
+    rt.check("keel-hal", &cfg.realtime)?;
     ports.states.write(*hal.state());
     let _ = ports.state_event.notify();
+    // Every motor answered and is in motor mode: ready for systemd.
+    ports.health.set_ready();
     match handoff.as_mut() {
         Some(h) => run_lockstep(&mut hal, &ports, &mut timer, h),
         None => run_realtime(&mut hal, &ports, &mut timer, &cfg),
     }
     timer.timer.end_cycle(&timer.ring, true);
+    supervisor.stop();
     tracing::info!("hal: termination requested: damping, leaving motor mode");
     match handoff.as_mut() {
         Some(h) => {
@@ -131,12 +160,17 @@ struct Ports {
     states: svc::BoardWriter<JointStateSample>,
     state_event: Notifier<ipc::Service>,
     telemetry: ShmRing<HalTelemetry>,
+    /// What the supervisor thread (systemd readiness and watchdog) learns from the loop.
+    health: std::sync::Arc<Health>,
 }
 
 impl Ports {
     fn publish(&self, hal: &Hal<AnyBus>, timing: &CycleTiming, timer: &mut HalTimer) {
         let state = hal.state();
         self.states.write(*state);
+        self.health.progress(state.counters.cycles);
+        self.health
+            .set_faulted(state.hal_flags & ipc_types::hal_flags::JOINT_LOST != 0);
         let _ = self.state_event.notify();
         let published = ipc_types::monotonic_ns();
         timer

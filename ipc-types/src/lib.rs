@@ -196,6 +196,9 @@ pub mod hal_flags {
     /// A joint has been silent for the watchdog's tick count: every joint is damped until all
     /// answer again.
     pub const JOINT_LOST: u32 = 8;
+    /// The controller is silent and the hal holds the last measured pose (`[hal]
+    /// on_controller_loss = "hold"`), for a bounded time before damping.
+    pub const HOLDING: u32 = 16;
 }
 
 /// Joint states for the whole robot, published by the hal once per cycle.
@@ -242,6 +245,9 @@ pub enum ControllerMode {
     Holding = 2,
     /// The robot state is outside what the controller can handle (e.g. fallen).
     Fault = 3,
+    /// No joint state for `hal_lost_ticks` ticks: the hal is gone. The controller stops
+    /// commanding and starts afresh from the measured joints when a hal answers again.
+    HalLost = 4,
 }
 
 impl ControllerMode {
@@ -251,6 +257,7 @@ impl ControllerMode {
             0 => Self::Starting,
             1 => Self::Balancing,
             2 => Self::Holding,
+            4 => Self::HalLost,
             _ => Self::Fault,
         }
     }

@@ -173,13 +173,89 @@ pub fn node(instance: &str) -> Result<Node<ipc::Service>, IpcError> {
         .map_err(|e| ipc_err("node", instance, e))
 }
 
-/// The one entry key of a Keel blackboard.
-const ENTRY: u32 = 0;
+/// What [`clean_dead_nodes`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeadNodes {
+    /// Dead nodes whose stale resources were removed.
+    pub removed: usize,
+    /// Dead nodes that could not be removed (another user's, or being removed by another
+    /// process).
+    pub failed: usize,
+}
+
+/// Removes the stale iceoryx2 resources (ports, connections, service references) of every dead
+/// node of `instance`, e.g. of a daemon killed with SIGKILL, so that its restarted successor
+/// can register its ports again. Daemons call it before opening their node.
+pub fn clean_dead_nodes(instance: &str) -> Result<DeadNodes, IpcError> {
+    let config = iceoryx_config(instance).map_err(|e| ipc_err("config", instance, e))?;
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(&config, |state| {
+        if let iceoryx2::node::NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ipc_err("node list", instance, e))?;
+    let mut report = DeadNodes::default();
+    for view in dead {
+        match view.try_remove_stale_resources() {
+            Ok(()) => report.removed += 1,
+            Err(_) => report.failed += 1,
+        }
+    }
+    Ok(report)
+}
+
+/// Writer slots of every Keel blackboard: entries `0..BOARD_SLOTS` of the same type.
+///
+/// iceoryx2 0.10 marks a blackboard entry as owned by one writer handle, and a writer killed
+/// with SIGKILL never gives that mark back: dead-node clean-up removes the dead writer port but
+/// not the mark, so while any other process keeps the service open (the peer daemon, a
+/// monitor) the entry can never be written again (`HandleAlreadyExists`; upstream
+/// eclipse-iceoryx/iceoryx2#2008). A restarted writer therefore takes the lowest slot still
+/// free, and a reader follows the slot written last. Slots below a live writer's are held by
+/// dead writers, so the live one is always the highest slot written since the service was
+/// created. After `BOARD_SLOTS − 1` crashed writers of one service while it stayed open, a
+/// further writer fails with [`BoardSlotsExhausted`]; stopping every process of the instance
+/// removes the service and frees them all (docs/deploy.md).
+pub const BOARD_SLOTS: u32 = 16;
+
+/// Samples that carry a [`crate::Header`]: a reader of a slotted blackboard picks the slot with
+/// the newest stamp when it opens.
+pub trait Stamped {
+    /// The sample's `CLOCK_MONOTONIC` stamp, ns.
+    fn stamp_ns(&self) -> u64;
+}
+
+macro_rules! stamped {
+    ($($t:ty),*) => {$(
+        impl Stamped for $t {
+            fn stamp_ns(&self) -> u64 {
+                self.header.stamp_ns
+            }
+        }
+    )*};
+}
+stamped!(
+    crate::JointCommandSample,
+    crate::JointStateSample,
+    crate::LockstepBatch,
+    crate::LockstepHold,
+    crate::CommandAck,
+    crate::RobotState
+);
+
+/// Every writer slot of a blackboard is held (by writers that died holding them).
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "all {BOARD_SLOTS} writer slots are held by writers that died without releasing them; stop every Keel process of this instance to reset the service"
+)]
+pub struct BoardSlotsExhausted;
 
 type Board = iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u32>;
 
-/// Creates blackboard `service` holding one `T`, or opens it when another process created it
-/// first; retries for a moment while a concurrent creation finishes.
+/// Creates blackboard `service` holding [`BOARD_SLOTS`] entries of `T`, or opens it when another
+/// process created it first; retries for a moment while a concurrent creation finishes.
 fn board<T: core::fmt::Debug + ZeroCopySend + Copy + Default + 'static>(
     node: &Node<ipc::Service>,
     service: &str,
@@ -189,13 +265,14 @@ fn board<T: core::fmt::Debug + ZeroCopySend + Copy + Default + 'static>(
         .map_err(|e| ipc_err("service name", service, e))?;
     let mut last = None;
     for _ in 0..200 {
-        let create = match node
+        let mut creator = node
             .service_builder(&name)
             .blackboard_creator::<u32>()
-            .max_readers(MAX_READERS)
-            .add::<T>(ENTRY, T::default())
-            .create()
-        {
+            .max_readers(MAX_READERS);
+        for slot in 0..BOARD_SLOTS {
+            creator = creator.add::<T>(slot, T::default());
+        }
+        let create = match creator.create() {
             Ok(b) => return Ok(b),
             Err(e) => e,
         };
@@ -218,31 +295,46 @@ fn board<T: core::fmt::Debug + ZeroCopySend + Copy + Default + 'static>(
 }
 
 /// The single writer of a latest-value exchange (joint commands, joint states): an iceoryx2
-/// blackboard with one entry. Readers always see the newest complete sample; its header's
-/// sequence number tells them whether it is new. (Not publish-subscribe: in iceoryx2 0.10 every
-/// publisher loan heap-allocates, see [`crate::ring`].)
+/// blackboard with [`BOARD_SLOTS`] entries, of which this writer holds one. Readers always see
+/// the newest complete sample; its header's sequence number tells them whether it is new. (Not
+/// publish-subscribe: in iceoryx2 0.10 every publisher loan heap-allocates, see
+/// [`crate::ring`].)
 pub struct BoardWriter<T: Copy + ZeroCopySend + core::fmt::Debug + 'static> {
     entry: iceoryx2::port::writer::EntryHandleMut<ipc::Service, u32, T>,
+    slot: u32,
     _writer: iceoryx2::port::writer::Writer<ipc::Service, u32>,
     _board: Board,
 }
 
 impl<T: Copy + ZeroCopySend + core::fmt::Debug + Default + 'static> BoardWriter<T> {
-    /// Opens the writer of `service` (creating the blackboard when needed).
+    /// Opens the writer of `service` (creating the blackboard when needed) on the lowest free
+    /// slot.
     pub fn open(node: &Node<ipc::Service>, service: &str) -> Result<Self, IpcError> {
         let board = board::<T>(node, service)?;
         let writer = board
             .writer_builder()
             .create()
             .map_err(|e| ipc_err("blackboard writer", service, e))?;
-        let entry = writer
-            .entry::<T>(&ENTRY)
-            .map_err(|e| ipc_err("blackboard entry", service, e))?;
-        Ok(Self {
-            entry,
-            _writer: writer,
-            _board: board,
-        })
+        for slot in 0..BOARD_SLOTS {
+            match writer.entry::<T>(&slot) {
+                Ok(entry) => {
+                    return Ok(Self {
+                        entry,
+                        slot,
+                        _writer: writer,
+                        _board: board,
+                    });
+                }
+                Err(iceoryx2::port::writer::EntryHandleMutError::HandleAlreadyExists) => continue,
+                Err(e) => return Err(ipc_err("blackboard entry", service, e)),
+            }
+        }
+        Err(ipc_err("blackboard entry", service, BoardSlotsExhausted))
+    }
+
+    /// The slot this writer holds: above 0 when earlier writers died holding theirs.
+    pub fn slot(&self) -> u32 {
+        self.slot
     }
 
     /// Replaces the value. allocates: no, blocks: no.
@@ -251,34 +343,69 @@ impl<T: Copy + ZeroCopySend + core::fmt::Debug + Default + 'static> BoardWriter<
     }
 }
 
-/// A reader of a latest-value exchange.
+/// A reader of a latest-value exchange: it reads the slot of the live writer (see
+/// [`BOARD_SLOTS`]), and moves to a higher slot as soon as a restarted writer writes there.
 pub struct BoardReader<T: Copy + ZeroCopySend + core::fmt::Debug + 'static> {
-    entry: iceoryx2::port::reader::EntryHandle<ipc::Service, u32, T>,
+    entries: Vec<iceoryx2::port::reader::EntryHandle<ipc::Service, u32, T>>,
+    /// Each slot's value when the reader opened: a slot whose generation has moved on since was
+    /// written since.
+    opened: Vec<iceoryx2::port::reader::BlackboardValue<T>>,
+    active: core::sync::atomic::AtomicUsize,
     _reader: iceoryx2::port::reader::Reader<ipc::Service, u32>,
     _board: Board,
 }
 
-impl<T: Copy + ZeroCopySend + core::fmt::Debug + Default + 'static> BoardReader<T> {
-    /// Opens a reader of `service` (creating the blackboard when needed).
+impl<T: Copy + ZeroCopySend + core::fmt::Debug + Default + Stamped + 'static> BoardReader<T> {
+    /// Opens a reader of `service` (creating the blackboard when needed), on the slot with the
+    /// newest sample.
     pub fn open(node: &Node<ipc::Service>, service: &str) -> Result<Self, IpcError> {
         let board = board::<T>(node, service)?;
         let reader = board
             .reader_builder()
             .create()
             .map_err(|e| ipc_err("blackboard reader", service, e))?;
-        let entry = reader
-            .entry::<T>(&ENTRY)
-            .map_err(|e| ipc_err("blackboard entry", service, e))?;
+        let mut entries = Vec::with_capacity(BOARD_SLOTS as usize);
+        for slot in 0..BOARD_SLOTS {
+            entries.push(
+                reader
+                    .entry::<T>(&slot)
+                    .map_err(|e| ipc_err("blackboard entry", service, e))?,
+            );
+        }
+        let opened: Vec<_> = entries.iter().map(|e| e.get()).collect();
+        let mut active = 0;
+        for (slot, value) in opened.iter().enumerate() {
+            if value.stamp_ns() > opened[active].stamp_ns() {
+                active = slot;
+            }
+        }
         Ok(Self {
-            entry,
+            entries,
+            opened,
+            active: core::sync::atomic::AtomicUsize::new(active),
             _reader: reader,
             _board: board,
         })
     }
 
-    /// The newest value. allocates: no, blocks: no.
+    /// The newest value of the live writer. allocates: no, blocks: no.
     pub fn read(&self) -> T {
-        *self.entry.get()
+        use core::sync::atomic::Ordering::Relaxed;
+        let mut active = self.active.load(Relaxed);
+        // A restarted writer takes a higher slot than any dead one: follow the highest written.
+        for slot in (active + 1..self.entries.len()).rev() {
+            if !self.entries[slot].is_up_to_date(&self.opened[slot]) {
+                active = slot;
+                self.active.store(slot, Relaxed);
+                break;
+            }
+        }
+        *self.entries[active].get()
+    }
+
+    /// The slot read from.
+    pub fn slot(&self) -> usize {
+        self.active.load(core::sync::atomic::Ordering::Relaxed)
     }
 }
 
@@ -441,5 +568,88 @@ impl CommandSubscriber {
                 Err(e) => return Err(ipc_err("receive", CMD_VEL, e)),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod restart_tests {
+    use super::*;
+    use crate::{Header, JointStateSample};
+
+    /// Set in the child process the test below starts: the child opens a writer, writes, and
+    /// dies by SIGKILL without releasing anything.
+    const CHILD_ENV: &str = "KEEL_BOARD_TEST_CHILD_INSTANCE";
+
+    fn sample(seq: u64) -> JointStateSample {
+        JointStateSample {
+            header: Header {
+                seq,
+                stamp_ns: crate::monotonic_ns(),
+            },
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_writer_killed_holding_its_entry_is_replaced_and_readers_follow() {
+        if let Ok(instance) = std::env::var(CHILD_ENV) {
+            let node = node(&instance).unwrap();
+            let w = BoardWriter::<JointStateSample>::open(&node, JOINT_STATE).unwrap();
+            w.write(sample(7));
+            // SAFETY: plain syscall; the process ends here, as with `kill -9`.
+            unsafe { libc::kill(libc::getpid(), libc::SIGKILL) };
+            unreachable!();
+        }
+        let instance = format!("slots{}", std::process::id());
+        let node = node(&instance).unwrap();
+        // The peer that keeps the service open while its writer dies.
+        let reader = BoardReader::<JointStateSample>::open(&node, JOINT_STATE).unwrap();
+        let status = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "services::restart_tests::a_writer_killed_holding_its_entry_is_replaced_and_readers_follow",
+            ])
+            .env(CHILD_ENV, &instance)
+            .stdout(std::process::Stdio::null())
+            .status()
+            .unwrap();
+        use std::os::unix::process::ExitStatusExt;
+        assert_eq!(
+            status.signal(),
+            Some(libc::SIGKILL),
+            "the child must die by SIGKILL"
+        );
+        assert_eq!(reader.read().header.seq, 7, "the child wrote before dying");
+
+        let cleaned = clean_dead_nodes(&instance).unwrap();
+        assert_eq!(
+            cleaned,
+            DeadNodes {
+                removed: 1,
+                failed: 0
+            }
+        );
+        let writer = BoardWriter::<JointStateSample>::open(&node, JOINT_STATE)
+            .expect("a restarted writer must get a slot while the dead one holds its own");
+        assert_eq!(writer.slot(), 1);
+        writer.write(sample(1));
+        assert_eq!(
+            reader.read().header.seq,
+            1,
+            "the open reader follows the new writer"
+        );
+        assert_eq!(reader.slot(), 1);
+        let late = BoardReader::<JointStateSample>::open(&node, JOINT_STATE).unwrap();
+        assert_eq!(
+            late.read().header.seq,
+            1,
+            "a reader opened later finds the live slot"
+        );
+        // A writer that goes away cleanly releases its slot for the next one.
+        drop(writer);
+        let next = BoardWriter::<JointStateSample>::open(&node, JOINT_STATE).unwrap();
+        assert_eq!(next.slot(), 1);
+        next.write(sample(2));
+        assert_eq!(reader.read().header.seq, 2);
     }
 }

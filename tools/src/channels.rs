@@ -130,6 +130,7 @@ pub fn mode_name(m: u32) -> &'static str {
         ipc_types::ControllerMode::Balancing => "balancing",
         ipc_types::ControllerMode::Holding => "holding",
         ipc_types::ControllerMode::Fault => "fault",
+        ipc_types::ControllerMode::HalLost => "hal_lost",
     }
 }
 

@@ -416,6 +416,7 @@ fn rt_config(a: &JitterArgs, cpu: Option<usize>) -> RealtimeConfig {
         fifo_priority: a.priority,
         lock_memory: a.mlockall,
         cpu,
+        ..Default::default()
     }
 }
 

@@ -231,6 +231,7 @@ pub fn run(a: &LatencyArgs) -> anyhow::Result<()> {
             fifo_priority: a.priority,
             lock_memory: false,
             cpu: None,
+            ..Default::default()
         },
     );
     let bus = a.bus.clone().unwrap_or_else(|| {
@@ -684,6 +685,7 @@ pub fn echo(a: &EchoArgs) -> anyhow::Result<()> {
             fifo_priority: a.priority,
             lock_memory: false,
             cpu: None,
+            ..Default::default()
         },
     );
     let mut side = open_side(&a.mode, &a.instance, &a.bus, true)?;

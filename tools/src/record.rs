@@ -162,6 +162,7 @@ fn record_thread(
             fifo_priority: SAMPLER_PRIORITY,
             lock_memory: false,
             cpu: None,
+            ..Default::default()
         },
     );
     let mut batch = Batch::default();

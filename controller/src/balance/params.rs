@@ -92,6 +92,11 @@ pub struct BalanceParams {
     /// Consecutive stale joint-state ticks after which the loop holds instead of balancing.
     /// Default 3. (Read by the loop; the controller itself does not count.)
     pub stale_ticks: u32,
+    /// Consecutive ticks without any new joint state after which the loop declares the hal
+    /// lost: it stops commanding, reports `HalLost`, and starts afresh from the measured joints
+    /// when a hal answers again. Default 50 (50 ms at 1 kHz; a restarted hal takes longer
+    /// than that to re-enter motor mode). (Read by the loop.)
+    pub hal_lost_ticks: u32,
     /// Cutoff of the CoM velocity filter, Hz. Default 15.
     pub velocity_cutoff_hz: f64,
     /// CoM velocity source. Default `filter`.
@@ -133,6 +138,7 @@ impl Default for BalanceParams {
             q_velocity: 1.0,
             r_zmp: 10.0,
             stale_ticks: 3,
+            hal_lost_ticks: 50,
             velocity_cutoff_hz: 15.0,
             velocity_source: VelocitySource::Filter,
             cop_margin_m: 0.01,
@@ -142,6 +148,7 @@ impl Default for BalanceParams {
                 fifo_priority: 75,
                 lock_memory: true,
                 cpu: None,
+                ..Default::default()
             },
             stepping: SteppingParams::default(),
             observer: ObserverParams::default(),
@@ -178,6 +185,12 @@ impl BalanceParams {
             .within_int("fifo_priority", self.realtime.fifo_priority, 0, 99)?;
         if self.stale_ticks == 0 {
             return Err(f.error("stale_ticks", "must be ≥ 1"));
+        }
+        if self.hal_lost_ticks <= self.stale_ticks {
+            return Err(f.error(
+                "hal_lost_ticks",
+                "must be greater than stale_ticks: a hal is lost only after it went stale",
+            ));
         }
         let nyquist = self.rate_hz / 2.0;
         if self.velocity_cutoff_hz >= nyquist {

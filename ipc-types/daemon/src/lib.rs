@@ -3,6 +3,8 @@
 //! the pacing ([`Clock`]), and the real-time set-up of a tick thread ([`apply_realtime`]).
 #![deny(missing_docs)]
 
+pub mod supervisor;
+
 use anyhow::Context;
 use clap::{CommandFactory, FromArgMatches, Parser};
 use keel_robot::RobotConfig;
@@ -42,6 +44,21 @@ pub struct RealtimeConfig {
     pub lock_memory: bool,
     /// CPU core to pin the tick thread to; none when absent.
     pub cpu: Option<usize>,
+    /// Refuse to run without SCHED_FIFO and locked memory (a real robot: default false here,
+    /// true in `config/robot-example.toml`; off in the embedded simulated robot).
+    pub required: bool,
+}
+
+/// `required = true` and the real-time settings were not all granted.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{process}: real-time settings required ([*.realtime] required = true) but not granted: {missing}; run as root or with CAP_SYS_NICE and CAP_IPC_LOCK (the systemd units grant them), or set LimitRTPRIO/LimitMEMLOCK"
+)]
+pub struct RealtimeError {
+    /// The process.
+    pub process: String,
+    /// What was refused.
+    pub missing: String,
 }
 
 /// What [`apply_realtime`] managed to do; each refusal is also logged as a warning.
@@ -53,6 +70,65 @@ pub struct RealtimeReport {
     pub memory_locked: bool,
     /// Pinned to this core.
     pub pinned: Option<usize>,
+}
+
+impl RealtimeReport {
+    /// Ok unless `rt.required` and SCHED_FIFO or locked memory were asked for and refused
+    /// (or not asked for at all: a required real-time daemon must ask for both).
+    pub fn check(&self, process: &str, rt: &RealtimeConfig) -> Result<(), RealtimeError> {
+        if !rt.required {
+            return Ok(());
+        }
+        let mut missing = Vec::new();
+        if !self.fifo {
+            missing.push(if rt.fifo_priority > 0 {
+                format!("SCHED_FIFO priority {}", rt.fifo_priority)
+            } else {
+                "SCHED_FIFO (fifo_priority = 0)".to_string()
+            });
+        }
+        if !self.memory_locked {
+            missing.push(if rt.lock_memory {
+                "locked memory".to_string()
+            } else {
+                "locked memory (lock_memory = false)".to_string()
+            });
+        }
+        if missing.is_empty() {
+            Ok(())
+        } else {
+            Err(RealtimeError {
+                process: process.to_string(),
+                missing: missing.join(", "),
+            })
+        }
+    }
+
+    /// The one start-up line saying what the process got.
+    pub fn summary(&self, rt: &RealtimeConfig) -> String {
+        let fifo = match (rt.fifo_priority > 0, self.fifo) {
+            (false, _) => "default scheduler (not asked for SCHED_FIFO)".to_string(),
+            (true, true) => format!("SCHED_FIFO priority {}", rt.fifo_priority.clamp(1, 99)),
+            (true, false) => format!(
+                "default scheduler (SCHED_FIFO {} refused)",
+                rt.fifo_priority
+            ),
+        };
+        let memory = match (rt.lock_memory, self.memory_locked) {
+            (false, _) => "memory not locked (not asked)",
+            (true, true) => "memory locked",
+            (true, false) => "memory NOT locked (refused)",
+        };
+        let cpu = match (rt.cpu, self.pinned) {
+            (None, _) => "not pinned".to_string(),
+            (Some(c), Some(_)) => format!("pinned to CPU {c}"),
+            (Some(c), None) => format!("NOT pinned to CPU {c} (refused)"),
+        };
+        format!(
+            "{fifo}, {memory}, {cpu}{}",
+            if rt.required { "; required" } else { "" }
+        )
+    }
 }
 
 /// Applies SCHED_FIFO, mlockall and CPU pinning to the calling thread where permitted, with a
@@ -94,6 +170,7 @@ pub fn apply_realtime(process: &str, rt: &RealtimeConfig) -> RealtimeReport {
             );
         }
     }
+    tracing::info!("{process}: real-time: {}", report.summary(rt));
     report
 }
 
@@ -158,6 +235,8 @@ pub fn init_daemon() {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour only for a person at a terminal: journald and log files get plain text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     install_termination_handler();
 }
@@ -194,6 +273,21 @@ pub fn run_daemon<A: clap::Args + std::fmt::Debug>(
     let cli = Cli::<A>::from_arg_matches(&command.get_matches()).unwrap_or_else(|e| e.exit());
     init_daemon();
     let robot = RobotConfig::load(cli.daemon.config.as_deref())?;
+    // A predecessor killed with SIGKILL leaves its iceoryx2 ports registered: remove them, so
+    // that this process can take its place while its peers keep running.
+    match ipc_types::services::clean_dead_nodes(&cli.daemon.instance) {
+        Ok(d) if d.removed + d.failed > 0 => tracing::warn!(
+            "{name}: removed the stale shared-memory resources of {} dead iceoryx2 node(s) (a Keel process that was killed){}",
+            d.removed,
+            if d.failed > 0 {
+                format!("; {} could not be removed (another user's?)", d.failed)
+            } else {
+                String::new()
+            }
+        ),
+        Ok(_) => {}
+        Err(e) => tracing::warn!("{name}: cannot look for dead Keel processes: {e}"),
+    }
     let opts = Options {
         clock: cli.daemon.clock(),
         instance: cli.daemon.instance,

@@ -141,9 +141,13 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     tracing::info!("hal: termination requested: damping, leaving motor mode");
     match handoff.as_mut() {
         Some(h) => {
-            // The termination request must not cut these waits short: the plant still answers.
+            // The termination request must not cut these waits short: the plant still answers
+            // when `keel sim` stops the daemons in order. But when `keel sim` itself died, the
+            // plant got the same SIGTERM: a short guard then keeps the hal from outliving
+            // everything by two full lockstep guards.
             h.shutting_down = true;
-            hal.shutdown(lockstep_timeout, h)
+            h.guard_ns = h.guard_ns.min(LOCKSTEP_SHUTDOWN_GUARD_NS);
+            hal.shutdown(h.guard_ns, h)
         }
         None => hal.shutdown(startup_timeout_ns, &mut UntilDeadline),
     }
@@ -152,6 +156,10 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     ports.states.write(last);
     Ok(())
 }
+
+/// Longest wait for the plant's answer to each of the two shutdown batches in lockstep, ns
+/// (a live plant answers in microseconds).
+const LOCKSTEP_SHUTDOWN_GUARD_NS: u64 = 1_000_000_000;
 
 /// The hal's iceoryx2 ports and rings towards the controller and monitors.
 struct Ports {

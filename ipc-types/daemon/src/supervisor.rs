@@ -192,6 +192,9 @@ impl Supervisor {
                         ]);
                         tracing::info!("{name}: ready");
                         last_status = Some(now);
+                        // Only progress made from now on earns a ping.
+                        pinged_progress = Some(health.snapshot().0);
+                        last_ping = now;
                     }
                     if announced_ready
                         && last_status.is_none_or(|t| now.duration_since(t) >= cfg.status_every)

@@ -1,11 +1,13 @@
 //! `keel`: the Keel command line. `keel sim` launches a simulated robot; `keel push-sweep` finds
 //! the largest survivable push per direction; `keel teleop` drives a running robot and `keel
 //! state` shows what it reports; `keel jitter`, `keel latency`, `keel stat`, `keel record`,
-//! `keel foxglove` and `keel plot` measure and show what the loop does (docs/tools.md).
+//! `keel foxglove` and `keel plot` measure and show what the loop does (docs/tools.md); `keel
+//! doctor` checks a robot computer (docs/deploy.md).
 
 mod attach;
 mod candump;
 mod channels;
+mod doctor;
 mod foxglove;
 mod geometry;
 mod jitter;
@@ -60,6 +62,9 @@ enum Cmd {
     Foxglove(foxglove::FoxgloveArgs),
     /// PNG plots of an MCAP recording.
     Plot(plot::PlotArgs),
+    /// Check this computer for real-time readiness (kernel, CPUs, limits, CAN, shared memory,
+    /// time sync) and say what to fix.
+    Doctor(doctor::DoctorArgs),
 }
 
 fn main() {
@@ -77,6 +82,7 @@ fn main() {
         Cmd::Record(a) => record::run(a),
         Cmd::Foxglove(a) => foxglove::run(a),
         Cmd::Plot(a) => plot::run(a),
+        Cmd::Doctor(a) => doctor::run(a),
     };
     if let Err(e) = result {
         eprintln!("keel: {e:#}");

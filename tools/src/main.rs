@@ -62,6 +62,12 @@ enum Cmd {
     Foxglove(foxglove::FoxgloveArgs),
     /// PNG plots of an MCAP recording.
     Plot(plot::PlotArgs),
+    /// Write keel's man pages and shell completions under DIR (the packaging script's use).
+    #[command(hide = true)]
+    WriteAssets {
+        /// Output directory (`man/`, `completions/`).
+        dir: std::path::PathBuf,
+    },
     /// Check this computer for real-time readiness (kernel, CPUs, limits, CAN, shared memory,
     /// time sync) and say what to fix.
     Doctor(doctor::DoctorArgs),
@@ -83,6 +89,10 @@ fn main() {
         Cmd::Foxglove(a) => foxglove::run(a),
         Cmd::Plot(a) => plot::run(a),
         Cmd::Doctor(a) => doctor::run(a),
+        Cmd::WriteAssets { dir } => {
+            use clap::CommandFactory;
+            keel_daemon::write_assets(Cli::command(), dir).map_err(anyhow::Error::from)
+        }
     };
     if let Err(e) = result {
         eprintln!("keel: {e:#}");

@@ -214,6 +214,47 @@ pub struct DaemonArgs {
     /// Lockstep with the simulator instead of the wall clock.
     #[arg(long)]
     pub lockstep: bool,
+    /// Write this program's man page and shell completions under DIR (`man/`, `completions/`)
+    /// and exit: the packaging script's use.
+    #[arg(long, hide = true, value_name = "DIR")]
+    pub write_assets: Option<std::path::PathBuf>,
+}
+
+/// Writes `command`'s man page to `dir/man/<name>.1` (one more per subcommand,
+/// `<name>-<sub>.1`) and its completions to `dir/completions/bash/<name>`,
+/// `dir/completions/zsh/_<name>` and `dir/completions/fish/<name>.fish`, the names the shells
+/// look for.
+pub fn write_assets(mut command: clap::Command, dir: &std::path::Path) -> std::io::Result<()> {
+    let name = command.get_name().to_string();
+    std::fs::create_dir_all(dir.join("man"))?;
+    command.build();
+    let mut page = Vec::new();
+    clap_mangen::Man::new(command.clone()).render(&mut page)?;
+    std::fs::write(dir.join("man").join(format!("{name}.1")), page)?;
+    for sub in command
+        .get_subcommands()
+        .filter(|s| !s.is_hide_set() && s.get_name() != "help")
+    {
+        let full = format!("{name}-{}", sub.get_name());
+        let mut page = Vec::new();
+        clap_mangen::Man::new(sub.clone())
+            .title(full.clone())
+            .render(&mut page)?;
+        std::fs::write(dir.join("man").join(format!("{full}.1")), page)?;
+    }
+    use clap_complete::Shell;
+    for (shell, sub, file) in [
+        (Shell::Bash, "bash", name.clone()),
+        (Shell::Zsh, "zsh", format!("_{name}")),
+        (Shell::Fish, "fish", format!("{name}.fish")),
+    ] {
+        let mut out = Vec::new();
+        clap_complete::generate(shell, &mut command, &name, &mut out);
+        let d = dir.join("completions").join(sub);
+        std::fs::create_dir_all(&d)?;
+        std::fs::write(d.join(file), out)?;
+    }
+    Ok(())
 }
 
 impl DaemonArgs {
@@ -270,7 +311,12 @@ pub fn run_daemon<A: clap::Args + std::fmt::Debug>(
     run: impl FnOnce(&RobotConfig, Options, A) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     let command = Cli::<A>::command().name(name).bin_name(name).about(about);
-    let cli = Cli::<A>::from_arg_matches(&command.get_matches()).unwrap_or_else(|e| e.exit());
+    let cli =
+        Cli::<A>::from_arg_matches(&command.clone().get_matches()).unwrap_or_else(|e| e.exit());
+    if let Some(dir) = &cli.daemon.write_assets {
+        write_assets(command, dir).with_context(|| format!("writing {}", dir.display()))?;
+        return Ok(());
+    }
     init_daemon();
     let robot = RobotConfig::load(cli.daemon.config.as_deref())?;
     // A predecessor killed with SIGKILL leaves its iceoryx2 ports registered: remove them, so

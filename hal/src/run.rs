@@ -137,7 +137,9 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
         None => run_realtime(&mut hal, &ports, &mut timer, &cfg),
     }
     timer.timer.end_cycle(&timer.ring, true);
-    supervisor.stop();
+    // Not waited for here: the damping frames below must follow the last cycle within the
+    // drivers' timeout, whatever the supervisor thread's scheduling.
+    supervisor.begin_stop();
     tracing::info!("hal: termination requested: damping, leaving motor mode");
     match handoff.as_mut() {
         Some(h) => {
@@ -154,6 +156,7 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     let mut last = *hal.state();
     last.hal_flags |= ipc_types::hal_flags::SHUTDOWN | ipc_types::hal_flags::DAMPING;
     ports.states.write(last);
+    supervisor.stop();
     Ok(())
 }
 

@@ -237,7 +237,14 @@ impl Supervisor {
         })
     }
 
-    /// Sends `STOPPING=1` and ends the thread.
+    /// Asks the thread to send `STOPPING=1` and end, without waiting for it: the caller may
+    /// have frames to send on time (the hal's shutdown) and this thread runs at normal
+    /// priority.
+    pub fn begin_stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+
+    /// Sends `STOPPING=1` and ends the thread, waiting for it.
     pub fn stop(mut self) {
         self.end();
     }

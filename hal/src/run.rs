@@ -18,6 +18,7 @@ use ipc_types::{
 };
 use keel_robot::RobotConfig;
 
+use keel_daemon::supervisor::{Health, Supervisor, SupervisorConfig};
 pub use keel_daemon::{Clock, Options};
 
 /// Error of [`run`].
@@ -41,6 +42,12 @@ pub enum RunError {
     /// The telemetry ring.
     #[error(transparent)]
     Ring(#[from] ipc_types::ring::RingError),
+    /// The supervisor thread could not be started.
+    #[error("starting the supervisor thread: {0}")]
+    Thread(std::io::Error),
+    /// `[hal.realtime] required = true` and the real-time settings were refused.
+    #[error(transparent)]
+    Realtime(#[from] keel_daemon::RealtimeError),
 }
 
 /// Runs the hal until a termination signal. Returns after damping and leaving motor mode.
@@ -80,7 +87,25 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             svc::HAL_TELEMETRY_RING,
             svc::STREAM_CAPACITY,
         )?,
+        health: Health::new(),
     };
+    let supervisor = Supervisor::spawn(
+        "keel-hal",
+        ports.health.clone(),
+        {
+            let (robot, instance) = (robot.clone(), opts.instance.clone());
+            move || crate::events::HalWatch::new(&robot, &instance)
+        },
+        SupervisorConfig::default(),
+    )
+    .map_err(RunError::Thread)?;
+    if ports.states.slot() > 0 {
+        tracing::warn!(
+            "hal: `{}`: writer slot {} (earlier hal(s) died holding the slots below)",
+            svc::JOINT_STATE,
+            ports.states.slot()
+        );
+    }
     let mut timer = HalTimer::open(&opts.instance)?;
     let lockstep_timeout = (cfg.lockstep_timeout_ms * 1e6) as u64;
     let mut handoff = match opts.clock {
@@ -101,28 +126,43 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     }
     tracing::info!("hal: all {} motors in motor mode", robot.joints.len());
 
-    let _rt = keel_daemon::apply_realtime("keel-hal", &cfg.realtime);
+    let rt = keel_daemon::apply_realtime("keel-hal", &cfg.realtime);
+    rt.check("keel-hal", &cfg.realtime)?;
     ports.states.write(*hal.state());
     let _ = ports.state_event.notify();
+    // Every motor answered and is in motor mode: ready for systemd.
+    ports.health.set_ready();
     match handoff.as_mut() {
         Some(h) => run_lockstep(&mut hal, &ports, &mut timer, h),
         None => run_realtime(&mut hal, &ports, &mut timer, &cfg),
     }
     timer.timer.end_cycle(&timer.ring, true);
+    // Not waited for here: the damping frames below must follow the last cycle within the
+    // drivers' timeout, whatever the supervisor thread's scheduling.
+    supervisor.begin_stop();
     tracing::info!("hal: termination requested: damping, leaving motor mode");
     match handoff.as_mut() {
         Some(h) => {
-            // The termination request must not cut these waits short: the plant still answers.
+            // The termination request must not cut these waits short: the plant still answers
+            // when `keel sim` stops the daemons in order. But when `keel sim` itself died, the
+            // plant got the same SIGTERM: a short guard then keeps the hal from outliving
+            // everything by two full lockstep guards.
             h.shutting_down = true;
-            hal.shutdown(lockstep_timeout, h)
+            h.guard_ns = h.guard_ns.min(LOCKSTEP_SHUTDOWN_GUARD_NS);
+            hal.shutdown(h.guard_ns, h)
         }
         None => hal.shutdown(startup_timeout_ns, &mut UntilDeadline),
     }
     let mut last = *hal.state();
     last.hal_flags |= ipc_types::hal_flags::SHUTDOWN | ipc_types::hal_flags::DAMPING;
     ports.states.write(last);
+    supervisor.stop();
     Ok(())
 }
+
+/// Longest wait for the plant's answer to each of the two shutdown batches in lockstep, ns
+/// (a live plant answers in microseconds).
+const LOCKSTEP_SHUTDOWN_GUARD_NS: u64 = 1_000_000_000;
 
 /// The hal's iceoryx2 ports and rings towards the controller and monitors.
 struct Ports {
@@ -131,12 +171,17 @@ struct Ports {
     states: svc::BoardWriter<JointStateSample>,
     state_event: Notifier<ipc::Service>,
     telemetry: ShmRing<HalTelemetry>,
+    /// What the supervisor thread (systemd readiness and watchdog) learns from the loop.
+    health: std::sync::Arc<Health>,
 }
 
 impl Ports {
     fn publish(&self, hal: &Hal<AnyBus>, timing: &CycleTiming, timer: &mut HalTimer) {
         let state = hal.state();
         self.states.write(*state);
+        self.health.progress(state.counters.cycles);
+        self.health
+            .set_faulted(state.hal_flags & ipc_types::hal_flags::JOINT_LOST != 0);
         let _ = self.state_event.notify();
         let published = ipc_types::monotonic_ns();
         timer

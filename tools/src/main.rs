@@ -1,11 +1,13 @@
 //! `keel`: the Keel command line. `keel sim` launches a simulated robot; `keel push-sweep` finds
 //! the largest survivable push per direction; `keel teleop` drives a running robot and `keel
 //! state` shows what it reports; `keel jitter`, `keel latency`, `keel stat`, `keel record`,
-//! `keel foxglove` and `keel plot` measure and show what the loop does (docs/tools.md).
+//! `keel foxglove` and `keel plot` measure and show what the loop does (docs/tools.md); `keel
+//! doctor` checks a robot computer (docs/deploy.md).
 
 mod attach;
 mod candump;
 mod channels;
+mod doctor;
 mod foxglove;
 mod geometry;
 mod jitter;
@@ -60,6 +62,15 @@ enum Cmd {
     Foxglove(foxglove::FoxgloveArgs),
     /// PNG plots of an MCAP recording.
     Plot(plot::PlotArgs),
+    /// Write keel's man pages and shell completions under DIR (the packaging script's use).
+    #[command(hide = true)]
+    WriteAssets {
+        /// Output directory (`man/`, `completions/`).
+        dir: std::path::PathBuf,
+    },
+    /// Check this computer for real-time readiness (kernel, CPUs, limits, CAN, shared memory,
+    /// time sync) and say what to fix.
+    Doctor(doctor::DoctorArgs),
 }
 
 fn main() {
@@ -77,6 +88,11 @@ fn main() {
         Cmd::Record(a) => record::run(a),
         Cmd::Foxglove(a) => foxglove::run(a),
         Cmd::Plot(a) => plot::run(a),
+        Cmd::Doctor(a) => doctor::run(a),
+        Cmd::WriteAssets { dir } => {
+            use clap::CommandFactory;
+            keel_daemon::write_assets(Cli::command(), dir).map_err(anyhow::Error::from)
+        }
     };
     if let Err(e) = result {
         eprintln!("keel: {e:#}");

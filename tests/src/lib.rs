@@ -136,6 +136,28 @@ pub fn scenario(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// `keel sim --bus shm --instance <instance>` plus `args`, not yet started.
+pub fn sim_command(instance: &str, args: &[&str]) -> Command {
+    let mut c = keel();
+    c.args(["sim", "--bus", "shm", "--instance", instance])
+        .args(args);
+    c
+}
+
+/// A lockstep `keel sim --json` of 150 simulated seconds (about 10 s of wall time) for a
+/// program that drives it from outside, as a teleop does: lockstep, because a real-time one on
+/// a shared test machine may miss deadlines, and with the command timeout stretched to 5 s of
+/// simulated time to match 10 Hz re-sends at about 15 times real time. Its stdout (the report)
+/// and stderr are piped.
+pub fn spawn_teleop_sim(instance: &str) -> std::process::Child {
+    sim_command(instance, &["--lockstep", "--duration", "150", "--json"])
+        .args(["--set", "controller.walking.command_timeout_s=5"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start keel sim")
+}
+
 /// Writes a scenario text to a temp file and returns its path.
 pub fn scenario_text(tag: &str, text: &str) -> PathBuf {
     let p = std::env::temp_dir().join(format!("keel-scenario-{}.toml", unique_instance(tag)));

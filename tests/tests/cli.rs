@@ -1,6 +1,6 @@
 //! `keel sim` as a user meets it: Ctrl-C stops every child cleanly and still prints the summary.
 
-use keel_tests::{keel, sim_lock, unique_instance};
+use keel_tests::{sim_lock, unique_instance};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
@@ -20,16 +20,7 @@ fn children_of_instance(instance: &str) -> usize {
 fn ctrl_c_stops_all_children_and_prints_the_summary() {
     let _lock = sim_lock();
     let instance = unique_instance("ctrlc");
-    let mut child = keel()
-        .args([
-            "sim",
-            "--duration",
-            "60",
-            "--bus",
-            "shm",
-            "--instance",
-            &instance,
-        ])
+    let mut child = keel_tests::sim_command(&instance, &["--duration", "60"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()

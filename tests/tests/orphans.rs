@@ -2,7 +2,7 @@
 //! to clean up), its children get SIGTERM from the kernel (`PR_SET_PDEATHSIG`), damp, leave
 //! motor mode and exit, in real time and in lockstep.
 
-use keel_tests::{keel, sim_lock, unique_instance};
+use keel_tests::{sim_lock, unique_instance};
 use std::time::{Duration, Instant};
 
 /// The pids whose parent is `parent` (from /proc).
@@ -42,16 +42,7 @@ fn alive(pid: u32) -> bool {
 fn sigkill_of_keel_sim_leaves_no_daemon(extra: &[&str]) {
     let _lock = sim_lock();
     let instance = unique_instance("orphan");
-    let mut sim = keel()
-        .args([
-            "sim",
-            "--duration",
-            "60",
-            "--bus",
-            "shm",
-            "--instance",
-            &instance,
-        ])
+    let mut sim = keel_tests::sim_command(&instance, &["--duration", "60"])
         .args(extra)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())

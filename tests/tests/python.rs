@@ -4,7 +4,7 @@
 //! forward for 3 s of wall time and stops it. The script's structures mirror the wire types
 //! with their iceoryx2 type names, so a layout that does not match fails at open time.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 #[test]
 fn the_python_example_walks_a_running_sim_and_reads_its_state() {
@@ -15,24 +15,7 @@ fn the_python_example_walks_a_running_sim_and_reads_its_state() {
     );
     let _lock = keel_tests::sim_lock();
     let instance = keel_tests::unique_instance("py");
-    // Lockstep (a real-time sim may miss deadlines on a shared test machine), with the
-    // command timeout stretched to match the script's 10 Hz re-sends at ~15× real time.
-    let sim = keel_tests::keel()
-        .args([
-            "sim",
-            "--lockstep",
-            "--bus",
-            "shm",
-            "--duration",
-            "150",
-            "--json",
-        ])
-        .args(["--set", "controller.walking.command_timeout_s=5"])
-        .args(["--instance", &instance])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let sim = keel_tests::spawn_teleop_sim(&instance);
     let out = Command::new(&py)
         .arg(keel_tests::workspace().join("tools/examples/cmd_vel.py"))
         .args(["--instance", &instance, "--vx", "0.3", "--seconds", "3"])

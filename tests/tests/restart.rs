@@ -319,6 +319,16 @@ fn a_hal_killed_with_sigkill_is_replaced_and_the_controller_reports_it_and_resum
 
 /// Kills the controller after a stable start, starts a new one, and returns the marks and the
 /// kill and restart instants.
+/// The marks from 10 ms after the kill to the restart (the recorder ran through them).
+fn gap_marks(marks: &[Mark], killed_at: u64, restart_at: u64) -> Vec<&Mark> {
+    let gap: Vec<&Mark> = marks
+        .iter()
+        .filter(|m| m.at_ns > killed_at + 10_000_000 && m.at_ns < restart_at)
+        .collect();
+    assert!(gap.len() > 100, "the recorder ran through the gap");
+    gap
+}
+
 fn replace_controller(stack: &mut Stack, rec: &Recorder) -> (u64, u64) {
     let killed_at = ipc_types::monotonic_ns();
     stack.kill9("keel-controller");
@@ -346,11 +356,7 @@ fn a_controller_killed_with_sigkill_is_replaced_and_the_joints_are_damped_meanwh
     let (mut stack, rec) = balancing_stack("ctlkill", "");
     let (killed_at, restart_at) = replace_controller(&mut stack, &rec);
     let marks = rec.marks();
-    let gap: Vec<&Mark> = marks
-        .iter()
-        .filter(|m| m.at_ns > killed_at + 10_000_000 && m.at_ns < restart_at)
-        .collect();
-    assert!(gap.len() > 100, "the recorder ran through the gap");
+    let gap = gap_marks(&marks, killed_at, restart_at);
     assert!(
         gap.iter()
             .all(|m| m.state.hal_flags & hal_flags::DAMPING != 0),
@@ -379,11 +385,7 @@ fn with_hold_the_robot_stands_through_a_controller_restart() {
     let (mut stack, rec) = balancing_stack("ctlhold", "on_controller_loss = \"hold\"");
     let (killed_at, restart_at) = replace_controller(&mut stack, &rec);
     let marks = rec.marks();
-    let gap: Vec<&Mark> = marks
-        .iter()
-        .filter(|m| m.at_ns > killed_at + 10_000_000 && m.at_ns < restart_at)
-        .collect();
-    assert!(gap.len() > 100, "the recorder ran through the gap");
+    let gap = gap_marks(&marks, killed_at, restart_at);
     assert!(
         gap.iter()
             .all(|m| m.state.hal_flags & hal_flags::HOLDING != 0),

@@ -122,28 +122,11 @@ fn gait_changes_while_walking_keep_the_speed_and_the_balance() {
 
 #[test]
 fn keel_teleop_drives_a_running_simulation_and_keel_state_shows_it() {
-    // As a user would: `keel sim` in one terminal, `keel teleop` in another. The simulation
-    // runs in lockstep (a real-time one on a shared test machine may miss deadlines), about
-    // 15 times faster than real time, so the command timeout is stretched to match the
-    // teleop's 10 Hz re-sends.
+    // As a user would: `keel sim` in one terminal, `keel teleop` in another (a lockstep sim
+    // with the command timeout stretched to its speed: `spawn_teleop_sim`).
     let _lock = sim_lock();
     let instance = unique_instance("teleop");
-    let sim = keel()
-        .args([
-            "sim",
-            "--lockstep",
-            "--bus",
-            "shm",
-            "--duration",
-            "150",
-            "--json",
-        ])
-        .args(["--set", "controller.walking.command_timeout_s=5"])
-        .args(["--instance", &instance])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let sim = keel_tests::spawn_teleop_sim(&instance);
     // Wait for the controller's first state.
     let started = Instant::now();
     loop {

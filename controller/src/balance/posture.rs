@@ -84,6 +84,17 @@ mod tests {
     use super::*;
     use crate::balance::BalanceParams;
 
+    /// Standing at heading 0.
+    fn standing<'a>(kin: &'a Kinematics, feet: &'a [[f64; 2]; 2], yaw: &'a [f64; 2]) -> Pose<'a> {
+        Pose {
+            kin,
+            feet_w: feet,
+            feet_yaw_w: yaw,
+            heading_rad: 0.0,
+            walking: false,
+        }
+    }
+
     #[test]
     fn standing_at_rest_the_targets_are_the_measured_posture() {
         let (_, ctrl, plant) = reference_controller(&BalanceParams::default());
@@ -91,13 +102,7 @@ mod tests {
         let kin = kinematics(&ctrl.model, &q, [true, true]);
         let (feet, yaw) = ctrl.odometry_feet(&kin);
         let com = com_world(&feet, &kin, [true, true]);
-        let pose = Pose {
-            kin: &kin,
-            feet_w: &feet,
-            feet_yaw_w: &yaw,
-            heading_rad: 0.0,
-            walking: false,
-        };
+        let pose = standing(&kin, &feet, &yaw);
         let t = stance_targets(&ctrl.model, &pose, com, [true, true], &q).unwrap();
         for leg in Leg::BOTH {
             let measured = ctrl.model.estimator.leg_angles(&q, leg);
@@ -120,13 +125,7 @@ mod tests {
         let (mut feet, yaw) = ctrl.odometry_feet(&kin);
         feet[0][0] += 2.0; // the left foot two metres ahead of where the legs can be
         let com = [0.0, 0.0];
-        let pose = Pose {
-            kin: &kin,
-            feet_w: &feet,
-            feet_yaw_w: &yaw,
-            heading_rad: 0.0,
-            walking: false,
-        };
+        let pose = standing(&kin, &feet, &yaw);
         let e = stance_targets(&ctrl.model, &pose, com, [true, true], &q).unwrap_err();
         assert_eq!(e, TickError::RestPostureUnreachable { leg: Leg::Left });
     }

@@ -386,10 +386,15 @@ fn with_hold_the_robot_stands_through_a_controller_restart() {
     let (killed_at, restart_at) = replace_controller(&mut stack, &rec);
     let marks = rec.marks();
     let gap = gap_marks(&marks, killed_at, restart_at);
+    let not_holding: Vec<_> = gap
+        .iter()
+        .filter(|m| m.state.hal_flags & hal_flags::HOLDING == 0)
+        .map(|m| ((m.at_ns - killed_at) / 1000, m.state.hal_flags))
+        .take(5)
+        .collect();
     assert!(
-        gap.iter()
-            .all(|m| m.state.hal_flags & hal_flags::HOLDING != 0),
-        "the hal holds the pose while no controller commands"
+        not_holding.is_empty(),
+        "the hal holds the pose while no controller commands; not holding at (µs after the kill, flags): {not_holding:?}"
     );
     let end = marks.last().unwrap();
     assert!(

@@ -51,6 +51,16 @@ pub enum RunError {
     /// `[controller.realtime] required = true` and the real-time settings were refused.
     #[error(transparent)]
     Realtime(#[from] keel_daemon::RealtimeError),
+    /// The hal runs another robot description.
+    #[error(
+        "the hal runs another robot description (fingerprint {hal:08x}, this controller's {own:08x}): controller and hal must be started with the same robot config; refusing to command"
+    )]
+    ForeignHal {
+        /// The hal's fingerprint.
+        hal: u32,
+        /// This controller's.
+        own: u32,
+    },
 }
 
 /// A problem handed to the MPC thread.
@@ -298,6 +308,7 @@ impl Tick {
             started: false,
             command: JointCommandSample {
                 joint_count: n as u32,
+                robot_fingerprint: robot.fingerprint(),
                 ..Default::default()
             },
             telemetry: ControllerTelemetry::default(),
@@ -602,6 +613,7 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     let rt = keel_daemon::apply_realtime("keel-controller", &params.realtime);
     rt.check("keel-controller", &params.realtime)?;
     let period = (1e9 / params.rate_hz).round() as u64;
+    let fingerprint = robot.fingerprint();
     let mut deadline = ipc_types::monotonic_ns() + period;
     let mut seq = 0u64;
     let mut overruns = 0u64;
@@ -632,6 +644,13 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
         };
         if keel_daemon::terminate_requested() {
             break;
+        }
+        if state.header.seq != 0 && state.robot_fingerprint != fingerprint {
+            supervisor.stop();
+            return Err(RunError::ForeignHal {
+                hal: state.robot_fingerprint,
+                own: fingerprint,
+            });
         }
         let publish = tick.step(Some(&state));
         health.progress(tick.telemetry_mut().tick);

@@ -42,7 +42,7 @@ pub struct HalConfig {
 impl Default for HalConfig {
     fn default() -> Self {
         Self {
-            rate_hz: 1000.0,
+            rate_hz: keel_robot::DEFAULT_RATE_HZ,
             reply_deadline_fraction: 0.9,
             watchdog_ticks: 3,
             damping_kd_nm_s_per_rad: 2.0,
@@ -71,10 +71,21 @@ impl HalConfig {
             field: format!("hal.{field}"),
             message,
         };
-        if !(c.rate_hz.is_finite() && c.rate_hz > 0.0 && c.rate_hz <= 10_000.0) {
+        if !(c.rate_hz.is_finite() && (100.0..=10_000.0).contains(&c.rate_hz)) {
             return Err(err(
                 "rate_hz",
-                format!("must be in (0, 10000] Hz, got {}", c.rate_hz),
+                format!("must be in [100, 10000] Hz, got {}", c.rate_hz),
+            ));
+        }
+        if let Some(ctl) = robot.section_rate_hz("controller")
+            && ctl != c.rate_hz
+        {
+            return Err(err(
+                "rate_hz",
+                format!(
+                    "{} Hz differs from controller.rate_hz = {ctl} Hz: there is one control rate, the hal cycles at the rate the controller ticks",
+                    c.rate_hz
+                ),
             ));
         }
         if !(c.reply_deadline_fraction > 0.0 && c.reply_deadline_fraction < 1.0) {
@@ -136,15 +147,28 @@ impl HalConfig {
         if c.damping_kd_nm_s_per_rad.is_nan() || c.damping_kd_nm_s_per_rad <= 0.0 {
             return Err(err("damping_kd_nm_s_per_rad", "must be > 0".into()));
         }
-        if c.startup_reply_timeout_ms.is_nan() || c.startup_reply_timeout_ms <= 0.0 {
-            return Err(err("startup_reply_timeout_ms", "must be > 0".into()));
-        }
-        if c.startup_attempts == 0 {
-            return Err(err("startup_attempts", "must be ≥ 1".into()));
-        }
-        if c.lockstep_timeout_ms.is_nan() || c.lockstep_timeout_ms <= 0.0 {
-            return Err(err("lockstep_timeout_ms", "must be > 0".into()));
-        }
+        // Upper bounds keep every time conversion far from overflow (ms → ns in u64) and catch
+        // units mistaken (a timeout of hours is a typo, not a choice).
+        let f = keel_robot::check::Fields::new(&robot.origin, "hal");
+        f.within(
+            "startup_reply_timeout_ms",
+            c.startup_reply_timeout_ms,
+            0.1,
+            10_000.0,
+            "ms",
+        )?;
+        f.within_int("startup_attempts", c.startup_attempts, 1, 1000)?;
+        // Lockstep's guard against a peer that stopped: long enough for a loaded machine, short
+        // enough that a stall is noticed.
+        f.within(
+            "lockstep_timeout_ms",
+            c.lockstep_timeout_ms,
+            1.0,
+            600_000.0,
+            "ms",
+        )?;
+        f.sub("realtime")
+            .within_int("fifo_priority", c.realtime.fifo_priority, 0, 99)?;
         Ok(c)
     }
 
@@ -193,6 +217,39 @@ mod tests {
             let e = HalConfig::from_robot(&robot).unwrap_err().to_string();
             assert!(e.contains(field), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn timeouts_priorities_and_rates_out_of_range_name_their_field() {
+        for (bad, field) in [
+            ("lockstep_timeout_ms = inf", "hal.lockstep_timeout_ms"),
+            ("lockstep_timeout_ms = 1e-9", "hal.lockstep_timeout_ms"),
+            (
+                "startup_reply_timeout_ms = inf",
+                "hal.startup_reply_timeout_ms",
+            ),
+            ("startup_attempts = 100000", "hal.startup_attempts"),
+            (
+                "realtime.fifo_priority = 1000",
+                "hal.realtime.fifo_priority",
+            ),
+        ] {
+            let robot = RobotConfig::from_toml(
+                &keel_robot::REFERENCE_ROBOT_TOML.replace("[hal]\n", &format!("[hal]\n{bad}\n")),
+                "t.toml",
+            )
+            .unwrap();
+            let e = HalConfig::from_robot(&robot).unwrap_err();
+            assert_eq!(e.field, field, "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_hal_rate_other_than_the_controllers_is_refused() {
+        let robot = robot_with_hal("rate_hz = 500.0");
+        let e = HalConfig::from_robot(&robot).unwrap_err();
+        assert_eq!(e.field, "hal.rate_hz");
+        assert!(e.message.contains("controller.rate_hz = 1000"), "{e}");
     }
 
     #[test]

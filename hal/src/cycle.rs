@@ -14,9 +14,10 @@ use crate::frame::CanFrame;
 use crate::mit::{self, Special};
 use crate::motor_map::MotorMap;
 use crate::safety::{self, JointLimits, Limited};
+use crate::supervise::{Obedience, Reading, Supervisor, Verdict};
 use ipc_types::{
     HalCounters, Header, JointCommand, JointCommandSample, JointState, JointStateSample,
-    JointStatus, MAX_JOINTS, hal_flags,
+    JointStatus, MAX_JOINTS, hal_flags, joint_flags,
 };
 use keel_robot::RobotConfig;
 
@@ -41,6 +42,9 @@ pub enum HalError {
         /// Timeout per attempt, ms.
         timeout_ms: f64,
     },
+    /// A termination signal arrived during start-up.
+    #[error("start-up interrupted by a termination signal")]
+    Interrupted,
     /// The config cannot be served (e.g. a motor id beyond the MIT reply's 8-bit field).
     #[error("joint `{joint}`: {message}")]
     Config {
@@ -107,7 +111,10 @@ pub struct Hal<B: CanBus> {
     last_command: Option<JointCommandSample>,
     missed: u32,
     damping: bool,
+    /// Joints whose values this cycle are fresh (a plausible reply).
     replied: [bool; MAX_JOINTS],
+    /// Joints that answered this cycle, plausibly or not: what waiting for replies waits for.
+    answered: [bool; MAX_JOINTS],
     ever_replied: [bool; MAX_JOINTS],
     /// Consecutive cycles each joint has not answered.
     silent_cycles: [u32; MAX_JOINTS],
@@ -120,6 +127,23 @@ pub struct Hal<B: CanBus> {
     /// What [`Hal::send_cycle`] leaves for [`Hal::finish_cycle`].
     cycle_flags: u32,
     cycle_command_seq: u64,
+    /// Per-joint supervision of the drivers' replies and obedience.
+    supervisors: Vec<Supervisor>,
+    /// The command each joint was sent this cycle (for the obedience check).
+    sent: [JointCommand; MAX_JOINTS],
+    /// Whether this cycle sent commands the drivers must follow (not start-up or shutdown).
+    supervising: bool,
+    /// Joints to send "enter motor mode" again at the next cycle.
+    reenter: JointMask,
+    /// The last command sample had a non-finite value: every joint damped until a good one.
+    nonfinite: bool,
+    /// [`joint_flags`] of each joint this cycle.
+    joint_flags: [u8; MAX_JOINTS],
+    /// [`RobotConfig::fingerprint`] of the hal's robot: commands must carry it.
+    fingerprint: u32,
+    /// Control period, ns: the supervision's clock (cycles × period), so that lockstep runs
+    /// judge replies in simulated time.
+    period_ns: u64,
 }
 
 impl<B: CanBus> Hal<B> {
@@ -142,6 +166,7 @@ impl<B: CanBus> Hal<B> {
         let n = robot.joints.len();
         let mut state = JointStateSample {
             joint_count: n as u32,
+            robot_fingerprint: robot.fingerprint(),
             ..Default::default()
         };
         for s in &mut state.joints[..n] {
@@ -158,6 +183,7 @@ impl<B: CanBus> Hal<B> {
             missed: 0,
             damping: true,
             replied: [false; MAX_JOINTS],
+            answered: [false; MAX_JOINTS],
             ever_replied: [false; MAX_JOINTS],
             silent_cycles: [0; MAX_JOINTS],
             joint_lost: false,
@@ -170,6 +196,18 @@ impl<B: CanBus> Hal<B> {
             seq: 0,
             cycle_flags: 0,
             cycle_command_seq: 0,
+            supervisors: robot
+                .joints
+                .iter()
+                .map(|j| Supervisor::new(JointLimits::of(j), j.motor.torque_max_nm))
+                .collect(),
+            sent: [JointCommand::default(); MAX_JOINTS],
+            supervising: false,
+            reenter: 0,
+            nonfinite: false,
+            joint_flags: [0; MAX_JOINTS],
+            fingerprint: robot.fingerprint(),
+            period_ns: (1e9 / cfg.rate_hz) as u64,
         })
     }
 
@@ -210,6 +248,10 @@ impl<B: CanBus> Hal<B> {
         let n = self.map.len();
         self.replied = [false; MAX_JOINTS];
         for _ in 0..attempts {
+            if keel_daemon::terminate_requested() {
+                return Err(HalError::Interrupted);
+            }
+            self.answered = [false; MAX_JOINTS];
             // What arrived before the request cannot answer it, and a receive buffer filled by
             // other traffic while the hal came up would drop the replies.
             self.take_received();
@@ -226,7 +268,7 @@ impl<B: CanBus> Hal<B> {
                 }
             }
             self.buses.flush();
-            let deadline_ns = ipc_types::monotonic_ns() + reply_timeout_ns;
+            let deadline_ns = ipc_types::monotonic_ns().saturating_add(reply_timeout_ns);
             wait.await_replies(
                 self,
                 Batch {
@@ -239,10 +281,16 @@ impl<B: CanBus> Hal<B> {
                 self.finish_state(0, 0);
                 return Ok(());
             }
-            // A failed attempt ends at its deadline, also when a refused frame ended it early.
-            let now = ipc_types::monotonic_ns();
-            if now < deadline_ns {
-                std::thread::sleep(std::time::Duration::from_nanos(deadline_ns - now));
+            // A failed attempt ends at its deadline, also when a refused frame ended it early;
+            // a termination request ends the wait (slices of 10 ms at most).
+            loop {
+                let now = ipc_types::monotonic_ns();
+                if now >= deadline_ns || keel_daemon::terminate_requested() {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_nanos(
+                    (deadline_ns - now).min(10_000_000),
+                ));
             }
         }
         let i = (0..n).find(|i| !self.replied[*i]).unwrap_or(0);
@@ -283,11 +331,30 @@ impl<B: CanBus> Hal<B> {
     /// joints whose frame the bus accepted. allocates: no, blocks: no.
     pub fn send_cycle(&mut self, fresh: Option<&JointCommandSample>) -> JointMask {
         let n = self.map.len();
-        let usable = fresh.filter(|c| c.joint_count as usize == n);
+        let mut flags = 0;
+        let mut usable = fresh.filter(|c| c.joint_count as usize == n);
+        if let Some(c) = usable
+            && c.robot_fingerprint != self.fingerprint
+        {
+            // Computed for another robot description (two joints swapped, other limits): no
+            // command at all, and said so.
+            self.counters.foreign_commands += 1;
+            flags |= hal_flags::FOREIGN_COMMAND;
+            usable = None;
+        } else if let Some(c) = usable
+            && !c.joints[..n].iter().all(safety::finite)
+        {
+            // A controller that computes NaN is broken: its whole command set is refused,
+            // every joint damped, and it does not count as a command for the watchdog.
+            self.counters.nonfinite_commands += 1;
+            self.nonfinite = true;
+            usable = None;
+        }
         if let Some(c) = usable {
             self.last_command = Some(*c);
             self.missed = 0;
             self.damping = false;
+            self.nonfinite = false;
             self.hold.cancel();
         } else {
             self.missed = self.missed.saturating_add(1);
@@ -301,47 +368,62 @@ impl<B: CanBus> Hal<B> {
                 self.hold.start(&pose[..n]);
             }
         }
-        let mut flags = 0;
         // Safety rule: with a joint lost (e.g. its bus down) the robot cannot be controlled, so
-        // every other joint is damped too, until all answer again; a hold ends there.
-        if self.joint_lost {
+        // every other joint is damped too, until all answer again; a hold ends there, and
+        // it does not start for a controller that sent non-finite commands.
+        if self.joint_lost || self.nonfinite {
             self.hold.cancel();
         }
         let holding = self.damping && self.hold.tick();
-        let damp = (self.damping || self.joint_lost) && !holding;
+        let damp = (self.damping || self.joint_lost || self.nonfinite) && !holding;
         self.cycle_command_seq = match (&self.last_command, damp) {
             (Some(c), false) => c.header.seq,
             _ => 0,
         };
         let mut sent = 0;
+        let reenter = std::mem::take(&mut self.reenter);
         for i in 0..n {
-            let js = if holding {
-                match safety::limit_command(&self.hold.command(i), &self.limits[i]) {
-                    Limited::Clean(c) | Limited::Clamped(c) => c,
-                    Limited::NonFinite => {
-                        safety::damping(self.damping_kd, self.state.joints[i].position_rad)
-                    }
-                }
-            } else if damp {
-                safety::damping(self.damping_kd, self.state.joints[i].position_rad)
+            self.joint_flags[i] = 0;
+            let measured = self.state.joints[i];
+            let js = if damp {
+                safety::damping(self.damping_kd, measured.position_rad)
             } else {
-                // Not damping implies a command was received.
-                let c = self
-                    .last_command
-                    .as_ref()
-                    .map(|c| c.joints[i])
-                    .unwrap_or_default();
-                match safety::limit_command(&c, &self.limits[i]) {
+                let c = if holding {
+                    self.hold.command(i)
+                } else {
+                    // Not damping implies a command was received.
+                    self.last_command
+                        .as_ref()
+                        .map(|c| c.joints[i])
+                        .unwrap_or_default()
+                };
+                match safety::limit_command(&c, &self.limits[i], &measured, self.damping_kd) {
                     Limited::Clean(c) => c,
                     Limited::Clamped(c) => {
                         flags |= hal_flags::LIMITED;
+                        self.joint_flags[i] |= joint_flags::LIMITED;
                         c
                     }
-                    Limited::NonFinite => {
-                        safety::damping(self.damping_kd, self.state.joints[i].position_rad)
+                    Limited::BeyondLimits(c) => {
+                        flags |= hal_flags::BEYOND_LIMITS;
+                        self.joint_flags[i] |= joint_flags::BEYOND_LIMITS;
+                        self.counters.beyond_limits += 1;
+                        c
                     }
+                    // Finite commands were checked above; the hold pose is measured.
+                    Limited::NonFinite => safety::damping(self.damping_kd, measured.position_rad),
                 }
             };
+            if reenter & (1 << i) != 0 {
+                let m = *self.map.slot(i);
+                if self.send(
+                    m.bus,
+                    &mit::special_frame(m.can_id, Special::EnterMotorMode),
+                ) {
+                    self.counters.motor_mode_reentries += 1;
+                }
+            }
+            self.sent[i] = js;
             if self.send_command(i, &js) {
                 sent |= 1 << i;
             }
@@ -356,8 +438,13 @@ impl<B: CanBus> Hal<B> {
         if self.joint_lost {
             flags |= hal_flags::JOINT_LOST;
         }
+        if self.nonfinite {
+            flags |= hal_flags::NON_FINITE;
+        }
         self.cycle_flags = flags;
+        self.supervising = true;
         self.replied = [false; MAX_JOINTS];
+        self.answered = [false; MAX_JOINTS];
         sent
     }
 
@@ -391,9 +478,10 @@ impl<B: CanBus> Hal<B> {
         }
     }
 
-    /// Whether every joint in `expected` has answered this cycle.
+    /// Whether every joint in `expected` has answered this cycle (an implausible reply is an
+    /// answer: nothing better will come this cycle).
     pub fn all_replied(&self, expected: JointMask) -> bool {
-        (0..self.map.len()).all(|i| expected & (1 << i) == 0 || self.replied[i])
+        (0..self.map.len()).all(|i| expected & (1 << i) == 0 || self.answered[i])
     }
 
     /// The last step of a cycle: joints that did not answer are stale (and, silent for
@@ -409,14 +497,29 @@ impl<B: CanBus> Hal<B> {
                 self.silent_cycles[i] = self.silent_cycles[i].saturating_add(1);
             }
         }
-        let lost = self.silent_cycles[..n]
-            .iter()
-            .any(|c| *c >= self.watchdog_ticks);
+        let mut lost = false;
+        for i in 0..n {
+            let sup = &self.supervisors[i];
+            if sup.disobeying() {
+                self.joint_flags[i] |= joint_flags::DISOBEYING;
+            }
+            let gave_up = sup.given_up() || sup.implausible_run() >= self.watchdog_ticks;
+            if gave_up {
+                self.cycle_flags |= hal_flags::DRIVER_FAULT;
+            }
+            lost |= gave_up || self.silent_cycles[i] >= self.watchdog_ticks;
+        }
+        if self.cycle_flags & hal_flags::DRIVER_FAULT != 0
+            && self.state.hal_flags & hal_flags::DRIVER_FAULT == 0
+        {
+            self.counters.driver_faults += 1;
+        }
         if lost && !self.joint_lost {
             self.counters.joint_loss_trips += 1;
         }
         self.joint_lost = lost;
         self.counters.cycles += 1;
+        self.supervising = false;
         self.finish_state(self.cycle_command_seq, self.cycle_flags);
         &self.state
     }
@@ -427,6 +530,7 @@ impl<B: CanBus> Hal<B> {
         let n = self.map.len();
         for exit in [false, true] {
             self.replied = [false; MAX_JOINTS];
+            self.answered = [false; MAX_JOINTS];
             let mut sent = 0;
             for i in 0..n {
                 let ok = if exit {
@@ -446,7 +550,7 @@ impl<B: CanBus> Hal<B> {
                 Batch {
                     kind: BatchKind::Control,
                     sent,
-                    deadline_ns: ipc_types::monotonic_ns() + reply_timeout_ns,
+                    deadline_ns: ipc_types::monotonic_ns().saturating_add(reply_timeout_ns),
                 },
             );
         }
@@ -494,13 +598,39 @@ impl<B: CanBus> Hal<B> {
         match mit::decode_reply(frame, m.host_id, &m.ranges) {
             Ok(r) => {
                 let j = m.reading_to_joint(&r);
+                self.counters.frames_rx += 1;
+                self.answered[i] = true;
+                let reading = Reading {
+                    position_rad: j.position_rad,
+                    velocity_rad_s: j.velocity_rad_s,
+                    torque_nm: j.torque_nm,
+                    at_ns: self.counters.cycles.saturating_mul(self.period_ns),
+                };
+                if self.supervisors[i].check(&reading) != Verdict::Plausible {
+                    // Never fed to the controller: the joint keeps its last good values and
+                    // goes stale.
+                    self.counters.implausible_replies += 1;
+                    self.cycle_flags |= hal_flags::IMPLAUSIBLE;
+                    self.joint_flags[i] |= joint_flags::IMPLAUSIBLE;
+                    return;
+                }
                 let s = &mut self.state.joints[i];
                 s.position_rad = j.position_rad;
                 s.velocity_rad_s = j.velocity_rad_s;
                 s.torque_nm = j.torque_nm;
                 self.replied[i] = true;
                 self.ever_replied[i] = true;
-                self.counters.frames_rx += 1;
+                if self.supervising {
+                    let o = self.supervisors[i].obeyed(
+                        &self.sent[i],
+                        j.position_rad,
+                        j.velocity_rad_s,
+                        j.torque_nm,
+                    );
+                    if o == Obedience::Reenter {
+                        self.reenter |= 1 << i;
+                    }
+                }
             }
             Err(_) => self.counters.frames_malformed += 1,
         }
@@ -522,6 +652,9 @@ impl<B: CanBus> Hal<B> {
             seq: self.seq,
             stamp_ns: ipc_types::monotonic_ns(),
         };
+        for i in 0..n {
+            self.state.joints[i].flags = self.joint_flags[i];
+        }
         self.state.command_seq = command_seq;
         self.state.hal_flags = flags;
         self.state.counters = self.counters;
@@ -552,6 +685,9 @@ mod tests {
         rx: VecDeque<CanFrame>,
         sent: Vec<CanFrame>,
         inject: Vec<CanFrame>,
+        /// Shaft torque follows each driver's MIT law at the shaft's state (0 when the driver
+        /// applies no command), instead of the fixed 1.5 N·m.
+        torque_follows: bool,
     }
 
     impl CanBus for FakeBus {
@@ -563,6 +699,15 @@ mod tests {
                 return Ok(());
             }
             for d in &mut self.drivers {
+                if self.torque_follows {
+                    let shaft = d.shaft();
+                    let torque_nm = d.shaft_command().map_or(0.0, |c| {
+                        c.kp_nm_per_rad * (c.position_rad - shaft.position_rad)
+                            + c.kd_nm_s_per_rad * (c.velocity_rad_s - shaft.velocity_rad_s)
+                            + c.torque_nm
+                    });
+                    d.set_shaft(JointReading { torque_nm, ..shaft });
+                }
                 if let Some(h) = d.on_frame(frame) {
                     self.rx.push_back(h.reply);
                 }
@@ -615,6 +760,7 @@ mod tests {
                 rx: VecDeque::new(),
                 sent: Vec::new(),
                 inject: Vec::new(),
+                torque_follows: false,
             })
             .collect();
         Hal::new(robot, cfg, BusSet::new(buses)).unwrap()
@@ -623,6 +769,7 @@ mod tests {
     fn command(robot: &RobotConfig, seq: u64, kp: f64) -> JointCommandSample {
         let mut c = JointCommandSample {
             joint_count: robot.joints.len() as u32,
+            robot_fingerprint: robot.fingerprint(),
             ..Default::default()
         };
         c.header.seq = seq;
@@ -790,19 +937,210 @@ mod tests {
         let mut c = command(&r, 1, 10.0);
         c.joints[0].position_rad = 3.0; // left hip yaw limit 0.5
         c.joints[0].torque_ff_nm = 500.0; // AK80-9 / cap 18
-        c.joints[1].torque_ff_nm = f64::NAN;
         let s = *h.cycle(Some(&c), soon());
         assert_ne!(s.hal_flags & hal_flags::LIMITED, 0);
+        assert_ne!(s.joints[0].flags & joint_flags::LIMITED, 0);
+        // The whole law is held to the cap at the measured state (0.25 rad, −0.5 rad/s): the
+        // set point is pulled in along with the feed-forward.
         let m0 = decode_last(&mut h, &r, 0);
-        assert!(
-            (m0.position_rad - 0.5).abs() < 1e-3 && (m0.torque_nm - 18.0).abs() < 0.02,
-            "{m0:?}"
-        );
-        let m1 = decode_last(&mut h, &r, 1);
+        let law = |m: &MitCommand| {
+            m.kp_nm_per_rad * (m.position_rad - 0.25)
+                + m.kd_nm_s_per_rad * (m.velocity_rad_s + 0.5)
+                + m.torque_nm
+        };
+        assert!((law(&m0) - 18.0).abs() < 0.1, "{m0:?}: {}", law(&m0));
+        assert!(m0.position_rad <= 0.5 + 1e-3, "{m0:?}");
+    }
+
+    #[test]
+    fn a_command_for_another_robot_description_is_dropped() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        let mut c = command(&r, 1, 10.0);
+        c.robot_fingerprint ^= 1;
+        for k in 0..3 {
+            c.header.seq = 1 + k;
+            let s = *h.cycle(Some(&c), soon());
+            assert_ne!(s.hal_flags & hal_flags::FOREIGN_COMMAND, 0);
+            assert_eq!(s.counters.foreign_commands, k + 1);
+            assert_eq!(s.robot_fingerprint, r.fingerprint());
+        }
         assert_eq!(
-            m1.kp_nm_per_rad, 0.0,
-            "non-finite command is treated as missing: damping"
+            h.counters().watchdog_trips,
+            0,
+            "never commanded: nothing to trip"
         );
+        for j in 0..r.joints.len() {
+            assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
+        }
+    }
+
+    /// Joint `name`'s emulated driver.
+    fn driver<'a>(h: &'a mut Hal<FakeBus>, r: &RobotConfig, name: &str) -> &'a mut EmulatedDriver {
+        let j = r.joints.iter().find(|j| j.name == name).unwrap();
+        let bus = h.buses_mut().bus_mut(j.bus);
+        let k = bus
+            .drivers
+            .iter()
+            .position(|d| d.can_id() == j.can_id)
+            .unwrap();
+        &mut bus.drivers[k]
+    }
+
+    #[test]
+    fn a_non_finite_value_in_one_joint_damps_every_joint_and_does_not_feed_the_watchdog() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        assert_eq!(s.hal_flags & hal_flags::DAMPING, 0);
+        let mut bad = command(&r, 2, 10.0);
+        bad.joints[1].torque_ff_nm = f64::NAN;
+        for k in 0..3 {
+            let s = *h.cycle(Some(&bad), soon());
+            assert_ne!(s.hal_flags & hal_flags::NON_FINITE, 0);
+            assert_ne!(s.hal_flags & hal_flags::DAMPING, 0);
+            assert_eq!(s.counters.nonfinite_commands, k + 1);
+            for j in 0..r.joints.len() {
+                assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
+            }
+            // It is no command: three of them trip the watchdog as silence would.
+            assert_eq!(s.counters.watchdog_trips, u64::from(k == 2));
+        }
+        let s = *h.cycle(Some(&command(&r, 3, 10.0)), soon());
+        assert_eq!(
+            s.hal_flags & (hal_flags::NON_FINITE | hal_flags::DAMPING),
+            0
+        );
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let m = decode_last(&mut h, &r, knee);
+        assert!(
+            (m.kp_nm_per_rad - 10.0).abs() < 0.2,
+            "{m:?} {:?}",
+            s.joints[knee]
+        );
+    }
+
+    #[test]
+    fn a_stray_set_zero_is_never_fed_as_truth_and_the_joint_is_given_up() {
+        let r = RobotConfig::reference();
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        let before = s.joints[knee].position_rad;
+        let id = r.joints[knee].can_id;
+        driver(&mut h, &r, "left_knee").on_frame(&mit::special_frame(id, Special::SetZero));
+        for k in 0..10 {
+            let s = *h.cycle(Some(&command(&r, 2 + k, 10.0)), soon());
+            assert_eq!(
+                s.joints[knee].position_rad, before,
+                "cycle {k}: the jump was believed"
+            );
+            assert_eq!(s.joints[knee].status(), JointStatus::Stale);
+            assert_ne!(s.joints[knee].flags & joint_flags::IMPLAUSIBLE, 0);
+            assert_eq!(s.counters.implausible_replies, k + 1);
+            if k >= 2 {
+                assert_ne!(s.hal_flags & hal_flags::DRIVER_FAULT, 0, "cycle {k}");
+                assert_eq!(s.counters.driver_faults, 1);
+            }
+            if k >= 3 {
+                // Flagged from the cycle after the one that found it.
+                assert_ne!(s.hal_flags & hal_flags::JOINT_LOST, 0, "cycle {k}");
+            }
+        }
+        // Every joint is damped.
+        for j in 0..r.joints.len() {
+            assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
+        }
+    }
+
+    #[test]
+    fn a_driver_that_left_motor_mode_is_noticed_and_reentered() {
+        let r = RobotConfig::reference();
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let id = r.joints[knee].can_id;
+        let mut h = hal(&r, &[]);
+        for b in 0..r.buses.len() {
+            h.buses_mut().bus_mut(b).torque_follows = true;
+        }
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        // kp 100 towards 1 rad from 0.25 rad: a loaded knee (75 N·m, cap 140).
+        let mut c = command(&r, 1, 100.0);
+        for j in &mut c.joints[..r.joints.len()] {
+            j.position_rad = 0.3;
+        }
+        c.joints[knee].position_rad = 1.0;
+        for k in 0..100 {
+            c.header.seq = 1 + k;
+            let s = *h.cycle(Some(&c), soon());
+            assert_eq!(s.joints[knee].flags & joint_flags::DISOBEYING, 0);
+        }
+        driver(&mut h, &r, "left_knee").on_frame(&mit::special_frame(id, Special::ExitMotorMode));
+        let mut reentered_at = None;
+        for k in 0..200 {
+            c.header.seq = 101 + k;
+            let s = *h.cycle(Some(&c), soon());
+            if s.counters.motor_mode_reentries > 0 && reentered_at.is_none() {
+                reentered_at = Some(k);
+            }
+            if k == 20 {
+                assert_ne!(s.joints[knee].flags & joint_flags::DISOBEYING, 0);
+            }
+        }
+        // Re-entered after DISOBEY_CYCLES, once, and obeying again.
+        let at = reentered_at.expect("never re-entered");
+        assert!((48..=52).contains(&at), "re-entered after {at} cycles");
+        let s = *h.state();
+        assert_eq!(s.counters.motor_mode_reentries, 1);
+        assert_eq!(s.joints[knee].flags & joint_flags::DISOBEYING, 0);
+        assert!(driver(&mut h, &r, "left_knee").motor_mode());
+        assert!(
+            s.joints[knee].torque_nm > 20.0,
+            "{}",
+            s.joints[knee].torque_nm
+        );
+        // A driver that leaves motor mode again and again is given up on: every joint damped.
+        for k in 0..400 {
+            driver(&mut h, &r, "left_knee")
+                .on_frame(&mit::special_frame(id, Special::ExitMotorMode));
+            c.header.seq = 301 + k;
+            h.cycle(Some(&c), soon());
+        }
+        let s = *h.state();
+        assert_eq!(s.counters.motor_mode_reentries, 3);
+        assert_eq!(s.counters.driver_faults, 1);
+        assert_ne!(s.hal_flags & hal_flags::DRIVER_FAULT, 0);
+        for j in 0..r.joints.len() {
+            assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
+        }
+    }
+
+    #[test]
+    fn a_joint_measured_beyond_its_limits_is_damped_and_flagged() {
+        let r = RobotConfig::reference();
+        let yaw = r
+            .joints
+            .iter()
+            .position(|j| j.name == "left_hip_yaw")
+            .unwrap();
+        let mut h = hal(&r, &[]);
+        let shaft = JointReading {
+            position_rad: 0.7, // limits ±0.5
+            velocity_rad_s: 0.0,
+            torque_nm: 0.0,
+        };
+        driver(&mut h, &r, "left_hip_yaw").set_shaft(shaft);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        let s = *h.cycle(Some(&command(&r, 1, 200.0)), soon());
+        assert_ne!(s.hal_flags & hal_flags::BEYOND_LIMITS, 0);
+        assert_ne!(s.joints[yaw].flags & joint_flags::BEYOND_LIMITS, 0);
+        assert_eq!(s.counters.beyond_limits, 1);
+        let m = decode_last(&mut h, &r, yaw);
+        assert_eq!(m.kp_nm_per_rad, 0.0);
+        // The other joints follow their commands.
+        assert!((decode_last(&mut h, &r, 3).kp_nm_per_rad - 200.0).abs() < 0.1);
     }
 
     #[test]

@@ -157,6 +157,16 @@ impl EmulatedDriver {
         }
     }
 
+    /// The motor's CAN id.
+    pub fn can_id(&self) -> u16 {
+        self.can_id
+    }
+
+    /// The shaft state the replies report.
+    pub fn shaft(&self) -> JointReading {
+        self.shaft
+    }
+
     /// Whether the driver is in motor mode.
     pub fn motor_mode(&self) -> bool {
         self.motor_mode

@@ -4,7 +4,7 @@
 //! once per occurrence and rate-limited. Nothing here runs on the cycle thread.
 
 use ipc_types::services as svc;
-use ipc_types::{HalCounters, JointStateSample, JointStatus, MAX_JOINTS, hal_flags};
+use ipc_types::{HalCounters, JointStateSample, JointStatus, MAX_JOINTS, hal_flags, joint_flags};
 use keel_daemon::supervisor::{RateLimit, Watch};
 use keel_robot::RobotConfig;
 use std::time::{Duration, Instant};
@@ -21,9 +21,15 @@ enum Kind {
     Answers,
     BadFrames,
     SendErrors,
+    NonFinite,
+    BeyondLimits,
+    Implausible,
+    Reentry,
+    DriverFault,
+    Foreign,
 }
 
-const KINDS: usize = 9;
+const KINDS: usize = 15;
 
 /// The hal's [`Watch`]: opens its own reader of the joint states.
 pub struct HalWatch {
@@ -155,6 +161,70 @@ impl HalWatch {
                     "{bad} malformed or unknown frame(s) dropped (totals {} malformed, {} unknown)",
                     c.frames_malformed, c.frames_unknown
                 )
+            });
+        }
+        let names = self.names.clone();
+        let names_with = |bit: u8| {
+            (0..n)
+                .filter(|i| now.joints[*i].flags & bit != 0)
+                .map(|i| names[i].as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        if c.nonfinite_commands > p.nonfinite_commands
+            && prev.hal_flags & hal_flags::NON_FINITE == 0
+        {
+            self.log(Kind::NonFinite, || {
+                format!(
+                    "the controller sent a NaN or infinite command (total {}): refused, damping every joint",
+                    c.nonfinite_commands
+                )
+            });
+        }
+        if c.beyond_limits > p.beyond_limits && prev.hal_flags & hal_flags::BEYOND_LIMITS == 0 {
+            let who = names_with(joint_flags::BEYOND_LIMITS);
+            self.log(Kind::BeyondLimits, || {
+                format!("measured beyond its position limits, damped: {who}")
+            });
+        }
+        if c.implausible_replies > p.implausible_replies {
+            let who = names_with(joint_flags::IMPLAUSIBLE);
+            let k = c.implausible_replies - p.implausible_replies;
+            self.log(Kind::Implausible, || {
+                format!(
+                    "{k} implausible repl(ies) dropped (total {}), not fed to the controller: {who}",
+                    c.implausible_replies
+                )
+            });
+        }
+        if c.motor_mode_reentries > p.motor_mode_reentries {
+            let who = names_with(joint_flags::DISOBEYING);
+            self.log(Kind::Reentry, || {
+                format!(
+                    "driver ignores its commands (out of motor mode?): \"enter motor mode\" sent again (total {}): {who}",
+                    c.motor_mode_reentries
+                )
+            });
+        }
+        if rose(hal_flags::DRIVER_FAULT) {
+            let who = {
+                let d = names_with(joint_flags::DISOBEYING);
+                let i = names_with(joint_flags::IMPLAUSIBLE);
+                [d, i]
+                    .into_iter()
+                    .filter(|s| !s.is_empty())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            self.log(Kind::DriverFault, || {
+                format!("gave up on a driver (disobeying or implausible replies), damping every joint: {who}")
+            });
+        }
+        if c.foreign_commands > p.foreign_commands
+            && prev.hal_flags & hal_flags::FOREIGN_COMMAND == 0
+        {
+            self.log(Kind::Foreign, || {
+                "commands for another robot description (fingerprint differs): dropped; the controller runs another robot config".into()
             });
         }
         let refused = c.send_errors.saturating_sub(p.send_errors);

@@ -21,3 +21,4 @@ pub mod mit;
 pub mod motor_map;
 pub mod run;
 pub mod safety;
+pub mod supervise;

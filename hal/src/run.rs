@@ -115,15 +115,23 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
 
     let mut hal = Hal::new(robot, &cfg, BusSet::new(buses))?;
     let startup_timeout_ns = (cfg.startup_reply_timeout_ms * 1e6) as u64;
-    match handoff.as_mut() {
-        Some(h) => hal.start(startup_timeout_ns, cfg.startup_attempts, robot, h)?,
+    let started = match handoff.as_mut() {
+        Some(h) => hal.start(startup_timeout_ns, cfg.startup_attempts, robot, h),
         None => hal.start(
             startup_timeout_ns,
             cfg.startup_attempts,
             robot,
             &mut UntilDeadline,
-        )?,
+        ),
+    };
+    if let Err(HalError::Interrupted) = started {
+        // Some motors may be in motor mode already: leave it before going.
+        tracing::info!("hal: termination requested during start-up: leaving motor mode");
+        shut_down(&mut hal, handoff.as_mut(), startup_timeout_ns);
+        supervisor.stop();
+        return Ok(());
     }
+    started?;
     tracing::info!("hal: all {} motors in motor mode", robot.joints.len());
 
     let rt = keel_daemon::apply_realtime("keel-hal", &cfg.realtime);
@@ -141,7 +149,17 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
     // drivers' timeout, whatever the supervisor thread's scheduling.
     supervisor.begin_stop();
     tracing::info!("hal: termination requested: damping, leaving motor mode");
-    match handoff.as_mut() {
+    shut_down(&mut hal, handoff.as_mut(), startup_timeout_ns);
+    let mut last = *hal.state();
+    last.hal_flags |= ipc_types::hal_flags::SHUTDOWN | ipc_types::hal_flags::DAMPING;
+    ports.states.write(last);
+    supervisor.stop();
+    Ok(())
+}
+
+/// Damping, then "exit motor mode", each batch waited for.
+fn shut_down(hal: &mut Hal<AnyBus>, handoff: Option<&mut LockstepHandoff>, reply_timeout_ns: u64) {
+    match handoff {
         Some(h) => {
             // The termination request must not cut these waits short: the plant still answers
             // when `keel sim` stops the daemons in order. But when `keel sim` itself died, the
@@ -149,15 +167,11 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             // everything by two full lockstep guards.
             h.shutting_down = true;
             h.guard_ns = h.guard_ns.min(LOCKSTEP_SHUTDOWN_GUARD_NS);
-            hal.shutdown(h.guard_ns, h)
+            let guard_ns = h.guard_ns;
+            hal.shutdown(guard_ns, h)
         }
-        None => hal.shutdown(startup_timeout_ns, &mut UntilDeadline),
+        None => hal.shutdown(reply_timeout_ns, &mut UntilDeadline),
     }
-    let mut last = *hal.state();
-    last.hal_flags |= ipc_types::hal_flags::SHUTDOWN | ipc_types::hal_flags::DAMPING;
-    ports.states.write(last);
-    supervisor.stop();
-    Ok(())
 }
 
 /// Longest wait for the plant's answer to each of the two shutdown batches in lockstep, ns
@@ -382,7 +396,7 @@ fn run_lockstep(
     let mut commanded = false;
     let mut waiting_since = ipc_types::monotonic_ns();
     while !keel_daemon::terminate_requested() {
-        let guard = commanded.then(|| ipc_types::monotonic_ns() + handoff.guard_ns);
+        let guard = commanded.then(|| ipc_types::monotonic_ns().saturating_add(handoff.guard_ns));
         let mut fresh = commands.take();
         while fresh.is_none() && !keel_daemon::terminate_requested() {
             let now = ipc_types::monotonic_ns();
@@ -494,7 +508,7 @@ impl ReplyWait<AnyBus> for LockstepHandoff {
             reserved: 0,
         });
         let _ = self.sent_event.notify();
-        let guard = ipc_types::monotonic_ns() + self.guard_ns;
+        let guard = ipc_types::monotonic_ns().saturating_add(self.guard_ns);
         let answered = loop {
             let a = self.done.read();
             if a.batch == self.batch {
@@ -514,7 +528,10 @@ impl ReplyWait<AnyBus> for LockstepHandoff {
         if let Some(mask) = answered
             && !hal.all_replied(mask)
         {
-            hal.collect_replies(mask, ipc_types::monotonic_ns() + self.guard_ns);
+            hal.collect_replies(
+                mask,
+                ipc_types::monotonic_ns().saturating_add(self.guard_ns),
+            );
             if !hal.all_replied(mask) {
                 hal.count_lockstep_stall();
             }

@@ -1,8 +1,10 @@
 //! Safety limits the hal enforces whatever the controller sends: positions clamped to the joint
-//! limits, torques to the smaller of motor range and cap, gains to the motor's ranges, and
-//! non-finite commands treated as missing.
+//! limits, gains and velocities to the motor's ranges, and the torque the whole MIT law
+//! `kp·(p − q) + kd·(v − q̇) + τ` would produce at the measured state kept within the smaller
+//! of motor range and cap. A joint measured beyond its limits gets damping, never stiffness.
+//! A non-finite command is rejected here; the cycle makes it a fault of the whole command set.
 
-use ipc_types::JointCommand;
+use ipc_types::{JointCommand, JointState};
 use keel_robot::Joint;
 
 /// One joint's limits in joint space, precomputed at start.
@@ -36,30 +38,80 @@ impl JointLimits {
     }
 }
 
+/// How far a joint may be measured beyond a limit and still be commanded (with torque back
+/// inside only), rad; further out it is damped. Joints rest on their limits (a straight knee at
+/// 0 rad): a reading a hair beyond must not make a stance leg limp.
+pub const BEYOND_LIMITS_DAMP_RAD: f64 = 0.05;
+
 /// Outcome of [`limit_command`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Limited {
     /// Within limits, passed unchanged.
     Clean(JointCommand),
-    /// At least one field was clamped.
+    /// At least one field was clamped, or the set points were pulled in so that the predicted
+    /// torque stays within the cap.
     Clamped(JointCommand),
-    /// A field was NaN or infinite: the command counts as missing.
+    /// The joint is measured beyond its position limits: damping instead of the command, or,
+    /// within [`BEYOND_LIMITS_DAMP_RAD`] of the limit, the command when its torque points back
+    /// inside.
+    BeyondLimits(JointCommand),
+    /// A field was NaN or infinite.
     NonFinite,
 }
 
-/// Applies the joint's limits to a command. allocates: no, blocks: no.
-pub fn limit_command(cmd: &JointCommand, lim: &JointLimits) -> Limited {
-    let fields = [
+/// Whether every field of `cmd` is finite.
+pub fn finite(cmd: &JointCommand) -> bool {
+    [
         cmd.position_rad,
         cmd.velocity_rad_s,
         cmd.kp_nm_per_rad,
         cmd.kd_nm_s_per_rad,
         cmd.torque_ff_nm,
-    ];
-    if fields.iter().any(|v| !v.is_finite()) {
+    ]
+    .iter()
+    .all(|v| v.is_finite())
+}
+
+/// The torque the MIT law `kp·(p − q) + kd·(v − q̇) + τ` produces at position `q_rad` and
+/// velocity `qd_rad_s`, N·m.
+pub fn predicted_torque_nm(cmd: &JointCommand, q_rad: f64, qd_rad_s: f64) -> f64 {
+    cmd.kp_nm_per_rad * (cmd.position_rad - q_rad)
+        + cmd.kd_nm_s_per_rad * (cmd.velocity_rad_s - qd_rad_s)
+        + cmd.torque_ff_nm
+}
+
+/// Applies the joint's limits to a command, given the joint's last measured state. Each field
+/// is clamped to its range; then, when the law would produce more than the torque limit at the
+/// measured state, the position and velocity set points are pulled towards the measured ones and
+/// the feed-forward scaled, all by the one factor that puts the predicted torque on the limit
+/// (stiffness and damping stay as commanded, so the joint still resists motion). A joint
+/// measured beyond its position limits gets [`damping`] with kd = `damping_kd`, unless it is
+/// within [`BEYOND_LIMITS_DAMP_RAD`] of the limit and the command's torque points back inside. The limit holds
+/// at the measured state; between two cycles (1 ms) the joint moves little. allocates: no,
+/// blocks: no.
+pub fn limit_command(
+    cmd: &JointCommand,
+    lim: &JointLimits,
+    measured: &JointState,
+    damping_kd: f64,
+) -> Limited {
+    if !finite(cmd) {
         return Limited::NonFinite;
     }
-    let out = JointCommand {
+    let q = measured.position_rad;
+    // How far beyond its limits the joint is, signed by the way out (+1 above, −1 below).
+    let (outside_rad, way_out) = if q > lim.position_max_rad {
+        (q - lim.position_max_rad, 1.0)
+    } else if q < lim.position_min_rad {
+        (lim.position_min_rad - q, -1.0)
+    } else {
+        (0.0, 0.0)
+    };
+    let damp = || Limited::BeyondLimits(damping(damping_kd.min(lim.kd_max), q));
+    if outside_rad > BEYOND_LIMITS_DAMP_RAD {
+        return damp();
+    }
+    let mut out = JointCommand {
         position_rad: cmd
             .position_rad
             .clamp(lim.position_min_rad, lim.position_max_rad),
@@ -72,6 +124,27 @@ pub fn limit_command(cmd: &JointCommand, lim: &JointLimits) -> Limited {
             .torque_ff_nm
             .clamp(-lim.torque_max_nm, lim.torque_max_nm),
     };
+    // A non-finite reading (never fed here by the hal) would make the scaling meaningless.
+    let qd = if measured.velocity_rad_s.is_finite() {
+        measured.velocity_rad_s
+    } else {
+        0.0
+    };
+    let tau = predicted_torque_nm(&out, q, qd);
+    if tau.abs() > lim.torque_max_nm {
+        let s = lim.torque_max_nm / tau.abs();
+        out.position_rad = q + s * (out.position_rad - q);
+        out.velocity_rad_s = qd + s * (out.velocity_rad_s - qd);
+        out.torque_ff_nm *= s;
+    }
+    if outside_rad > 0.0 {
+        // Just past a limit (a straight knee a hair beyond 0): a torque back inside passes,
+        // one further out is replaced by damping.
+        if predicted_torque_nm(&out, q, qd) * way_out > 0.0 {
+            return damp();
+        }
+        return Limited::BeyondLimits(out);
+    }
     if out == *cmd {
         Limited::Clean(out)
     } else {
@@ -106,6 +179,15 @@ mod tests {
         }
     }
 
+    const KD: f64 = 2.0;
+
+    fn at(q: f64) -> JointState {
+        JointState {
+            position_rad: q,
+            ..Default::default()
+        }
+    }
+
     fn cmd(p: f64, t: f64) -> JointCommand {
         JointCommand {
             position_rad: p,
@@ -119,18 +201,18 @@ mod tests {
     #[test]
     fn command_within_limits_passes_unchanged() {
         assert_eq!(
-            limit_command(&cmd(0.1, 5.0), &lim()),
+            limit_command(&cmd(0.1, 5.0), &lim(), &at(0.1), KD),
             Limited::Clean(cmd(0.1, 5.0))
         );
     }
 
     #[test]
     fn position_is_clamped_to_joint_limits() {
-        let Limited::Clamped(c) = limit_command(&cmd(2.0, 0.0), &lim()) else {
+        let Limited::Clamped(c) = limit_command(&cmd(2.0, 0.0), &lim(), &at(0.79), KD) else {
             panic!()
         };
         assert_eq!(c.position_rad, 0.8);
-        let Limited::Clamped(c) = limit_command(&cmd(-2.0, 0.0), &lim()) else {
+        let Limited::Clamped(c) = limit_command(&cmd(-2.0, 0.0), &lim(), &at(-0.49), KD) else {
             panic!()
         };
         assert_eq!(c.position_rad, -0.5);
@@ -138,7 +220,7 @@ mod tests {
 
     #[test]
     fn torque_is_clamped_to_the_smaller_of_cap_and_motor_range() {
-        let Limited::Clamped(c) = limit_command(&cmd(0.0, -100.0), &lim()) else {
+        let Limited::Clamped(c) = limit_command(&cmd(0.0, -100.0), &lim(), &at(0.0), KD) else {
             panic!()
         };
         assert_eq!(c.torque_ff_nm, -60.0);
@@ -154,7 +236,7 @@ mod tests {
         let mut c = cmd(0.0, 0.0);
         c.kp_nm_per_rad = -3.0;
         c.kd_nm_s_per_rad = 99.0;
-        let Limited::Clamped(o) = limit_command(&c, &lim()) else {
+        let Limited::Clamped(o) = limit_command(&c, &lim(), &at(0.0), KD) else {
             panic!()
         };
         assert_eq!((o.kp_nm_per_rad, o.kd_nm_s_per_rad), (0.0, 5.0));
@@ -163,12 +245,73 @@ mod tests {
     #[test]
     fn non_finite_command_counts_as_missing() {
         assert_eq!(
-            limit_command(&cmd(f64::NAN, 0.0), &lim()),
+            limit_command(&cmd(f64::NAN, 0.0), &lim(), &at(0.0), KD),
             Limited::NonFinite
         );
         assert_eq!(
-            limit_command(&cmd(0.0, f64::INFINITY), &lim()),
+            limit_command(&cmd(0.0, f64::INFINITY), &lim(), &at(0.0), KD),
             Limited::NonFinite
+        );
+    }
+
+    #[test]
+    fn the_torque_of_the_whole_law_is_capped_at_the_measured_state() {
+        // kp 500 N·m/rad × 0.5 rad error alone is 250 N·m against a 60 N·m limit.
+        let mut c = cmd(0.6, 0.0);
+        c.kp_nm_per_rad = 500.0;
+        let m = JointState {
+            position_rad: 0.1,
+            velocity_rad_s: -2.0,
+            ..Default::default()
+        };
+        let uncapped = predicted_torque_nm(&c, m.position_rad, m.velocity_rad_s);
+        assert!(uncapped > 200.0, "{uncapped}");
+        let Limited::Clamped(o) = limit_command(&c, &lim(), &m, KD) else {
+            panic!()
+        };
+        let tau = predicted_torque_nm(&o, m.position_rad, m.velocity_rad_s);
+        assert!((tau - 60.0).abs() < 1e-9, "{tau}");
+        // The stiffness is kept: the set point is pulled in, not the gain.
+        assert_eq!((o.kp_nm_per_rad, o.kd_nm_s_per_rad), (500.0, 1.0));
+        assert!(o.position_rad > 0.1 && o.position_rad < 0.6);
+        // Also in the other direction, and when the feed-forward is what is too much.
+        let mut c = cmd(-0.4, -50.0);
+        c.kp_nm_per_rad = 100.0;
+        let Limited::Clamped(o) = limit_command(&c, &lim(), &m, KD) else {
+            panic!()
+        };
+        let tau = predicted_torque_nm(&o, m.position_rad, m.velocity_rad_s);
+        assert!((tau + 60.0).abs() < 1e-9, "{tau}");
+    }
+
+    #[test]
+    fn a_law_within_the_cap_is_not_touched_however_large_its_gains() {
+        let mut c = cmd(0.2, 3.0);
+        c.kp_nm_per_rad = 500.0;
+        let m = at(0.2);
+        assert_eq!(limit_command(&c, &lim(), &m, KD), Limited::Clean(c));
+    }
+
+    #[test]
+    fn a_joint_measured_beyond_its_limits_gets_damping_not_stiffness() {
+        let mut c = cmd(0.7, 10.0);
+        c.kp_nm_per_rad = 300.0;
+        for q in [0.86, -0.6] {
+            let Limited::BeyondLimits(o) = limit_command(&c, &lim(), &at(q), KD) else {
+                panic!("{q}")
+            };
+            assert_eq!(o, damping(KD, q));
+        }
+        // A hair beyond a limit: a torque back inside passes, one further out does not.
+        let inward = cmd(0.7, 0.0);
+        let Limited::BeyondLimits(o) = limit_command(&inward, &lim(), &at(0.81), KD) else {
+            panic!()
+        };
+        assert_eq!(o, inward);
+        let outward = cmd(0.8, 20.0);
+        assert_eq!(
+            limit_command(&outward, &lim(), &at(0.81), KD),
+            Limited::BeyondLimits(damping(KD, 0.81))
         );
     }
 }

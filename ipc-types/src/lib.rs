@@ -77,8 +77,9 @@ pub struct JointCommandSample {
     /// Number of valid entries in `joints`; 0 says "no command this tick" (see
     /// [`JointCommandSample::no_command`]).
     pub joint_count: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Fingerprint of the robot description the command was computed for
+    /// (`keel_robot::RobotConfig::fingerprint`): the hal drops a command for another robot.
+    pub robot_fingerprint: u32,
     /// Per-joint commands; entries at and beyond `joint_count` are ignored.
     pub joints: [JointCommand; MAX_JOINTS],
 }
@@ -103,7 +104,7 @@ impl Default for JointCommandSample {
             header: Header::default(),
             state_seq: 0,
             joint_count: 0,
-            reserved: 0,
+            robot_fingerprint: 0,
             joints: [JointCommand::default(); MAX_JOINTS],
         }
     }
@@ -145,8 +146,10 @@ pub struct JointState {
     pub torque_nm: f64,
     /// [`JointStatus`] as a byte.
     pub status: u8,
+    /// [`joint_flags`] bits: what the hal did about this joint this cycle.
+    pub flags: u8,
     /// Reserved, zero.
-    pub reserved: [u8; 7],
+    pub reserved: [u8; 6],
 }
 
 impl JointState {
@@ -183,6 +186,20 @@ pub struct HalCounters {
     /// ran into the wall-clock guard `lockstep_timeout_ms`, i.e. a peer that stopped taking
     /// part. Zero in every healthy lockstep run; always zero in real time.
     pub lockstep_stalls: u64,
+    /// Command samples with a NaN or infinite value in any joint: each damps every joint and
+    /// does not feed the watchdog.
+    pub nonfinite_commands: u64,
+    /// Joint-cycles a joint was measured beyond its position limits (and damped).
+    pub beyond_limits: u64,
+    /// Replies dropped as implausible (position outside the limits' margin, a jump the motor
+    /// cannot make in the time since the last reply, torque beyond the motor's range).
+    pub implausible_replies: u64,
+    /// "Enter motor mode" re-sent to a driver that stopped following its commands.
+    pub motor_mode_reentries: u64,
+    /// Joints given up on: a driver that kept disobeying, or kept sending implausible replies.
+    pub driver_faults: u64,
+    /// Command samples for another robot description (their fingerprint differs): dropped.
+    pub foreign_commands: u64,
 }
 
 /// Bit flags in [`JointStateSample::hal_flags`].
@@ -199,6 +216,30 @@ pub mod hal_flags {
     /// The controller is silent and the hal holds the last measured pose (`[hal]
     /// on_controller_loss = "hold"`), for a bounded time before damping.
     pub const HOLDING: u32 = 16;
+    /// The last command sample had a NaN or infinite value: every joint is damped until a
+    /// finite one arrives.
+    pub const NON_FINITE: u32 = 32;
+    /// A joint is measured beyond its position limits and damped (see [`super::joint_flags`]).
+    pub const BEYOND_LIMITS: u32 = 64;
+    /// A joint's reply was dropped as implausible this cycle.
+    pub const IMPLAUSIBLE: u32 = 128;
+    /// A driver stopped following its commands or kept replying implausibly: the hal gave up
+    /// on it and damps every joint (the hal's log names the joint).
+    pub const DRIVER_FAULT: u32 = 256;
+    /// The last command sample was for another robot description: dropped.
+    pub const FOREIGN_COMMAND: u32 = 512;
+}
+
+/// Bit flags in [`JointState::flags`].
+pub mod joint_flags {
+    /// The command was clamped, or its predicted torque capped.
+    pub const LIMITED: u8 = 1;
+    /// Measured beyond its position limits: damped.
+    pub const BEYOND_LIMITS: u8 = 2;
+    /// This cycle's reply was implausible and dropped (the values are the last good ones).
+    pub const IMPLAUSIBLE: u8 = 4;
+    /// The driver does not follow its commands (re-entering motor mode, or given up).
+    pub const DISOBEYING: u8 = 8;
 }
 
 /// Joint states for the whole robot, published by the hal once per cycle.
@@ -214,6 +255,11 @@ pub struct JointStateSample {
     pub joint_count: u32,
     /// [`hal_flags`] bits.
     pub hal_flags: u32,
+    /// Fingerprint of the hal's robot description (`keel_robot::RobotConfig::fingerprint`): a
+    /// controller whose own differs refuses to run.
+    pub robot_fingerprint: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
     /// Hal counters at the end of this cycle.
     pub counters: HalCounters,
     /// Per-joint states.
@@ -227,6 +273,8 @@ impl Default for JointStateSample {
             command_seq: 0,
             joint_count: 0,
             hal_flags: 0,
+            robot_fingerprint: 0,
+            reserved: 0,
             counters: HalCounters::default(),
             joints: [JointState::default(); MAX_JOINTS],
         }
@@ -715,13 +763,13 @@ mod tests {
         );
         assert_eq!(align_of::<JointCommandSample>(), 8);
         assert_eq!((size_of::<JointState>(), align_of::<JointState>()), (32, 8));
-        assert_eq!(size_of::<HalCounters>(), 80);
+        assert_eq!(size_of::<HalCounters>(), 128);
         assert_eq!(
             size_of::<JointStateSample>(),
-            16 + 8 + 8 + 80 + 32 * MAX_JOINTS
+            16 + 8 + 8 + 8 + 128 + 32 * MAX_JOINTS
         );
         assert_eq!(size_of::<LockstepBatch>(), 16 + 8 + 8 + 8);
-        assert_eq!(size_of::<HalTelemetry>(), 16 + 5 * 8 + 80 + 7 * 8);
+        assert_eq!(size_of::<HalTelemetry>(), 16 + 5 * 8 + 128 + 7 * 8);
         assert_eq!(
             size_of::<timing::TimingHistogram>(),
             4 * 8 + 4 * timing::TIMING_BINS

@@ -13,6 +13,40 @@
 use std::marker::PhantomData;
 use std::sync::atomic::{AtomicU64, Ordering, fence};
 
+/// Plain data a ring may carry: rebuilt from bytes another process wrote, so every bit pattern
+/// of `size_of::<Self>()` bytes must be a valid value (no `bool`, `char`, enums, references or
+/// pointers), and the layout fixed (`#[repr(C)]`).
+///
+/// ```compile_fail
+/// // A bool read back from shared bytes could be 2: not a ring sample.
+/// let _ = ipc_types::ring::ShmRing::<bool>::open("doc", "bool", 4);
+/// ```
+///
+/// # Safety
+/// The implementer promises the above.
+pub unsafe trait Pod: Copy + 'static {}
+
+// SAFETY: repr(C) structs of integers, floats and arrays of them; every status or kind field is
+// a plain integer decoded with a fallback for unknown values.
+unsafe impl Pod for crate::ControllerTelemetry {}
+// SAFETY: as above.
+unsafe impl Pod for crate::HalTelemetry {}
+// SAFETY: as above.
+unsafe impl Pod for crate::PlantTruth {}
+// SAFETY: as above.
+unsafe impl Pod for crate::timing::TimingSample {}
+
+/// The type's identity in a ring's header: FNV-1a of its name and size, so that a reader built
+/// with another sample type (or another version of it) is refused.
+fn type_hash<T: Pod>() -> u64 {
+    let name = std::any::type_name::<T>();
+    name.bytes()
+        .chain(std::mem::size_of::<T>().to_le_bytes())
+        .fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+        })
+}
+
 const MAGIC: u64 = 0x4B45_454C_5249_4E47; // "KEELRING"
 const HEADER_WORDS: usize = 8;
 /// Largest sample a ring carries, bytes.
@@ -52,7 +86,7 @@ impl Drop for Mapping {
 }
 
 /// One process's handle on a ring of `T` samples.
-pub struct ShmRing<T: Copy> {
+pub struct ShmRing<T: Pod> {
     map: Mapping,
     capacity: u64,
     slot_words: usize,
@@ -60,7 +94,7 @@ pub struct ShmRing<T: Copy> {
 }
 
 /// A reader's position in a ring.
-pub struct RingReader<T: Copy> {
+pub struct RingReader<T: Pod> {
     ring: ShmRing<T>,
     next: u64,
 }
@@ -86,9 +120,13 @@ pub fn remove_rings(instance: &str) {
     }
 }
 
-impl<T: Copy> ShmRing<T> {
+impl<T: Pod> ShmRing<T> {
     /// Opens (creating when absent) ring `name` of `instance` with room for `capacity` samples.
-    /// Every opener must agree on `T` and `capacity`.
+    /// Every opener must agree on `T` and `capacity`: the header records the sample's size and
+    /// type, and a ring with others is refused. A ring file is created exclusively (`O_EXCL`,
+    /// mode 0600); an existing one is used only when this user owns it, nobody else may write
+    /// it, and it has the ring's full size (a file pre-created by another user, or cut short,
+    /// is refused, so it can neither feed a daemon samples nor crash it by being truncated).
     pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
         let path = ring_path(instance, name);
         let err = |reason: String| RingError {
@@ -104,24 +142,54 @@ impl<T: Copy> ShmRing<T> {
         let slot_words = 1 + size.div_ceil(8);
         let len_bytes = 8 * (HEADER_WORDS + slot_words * capacity);
         let cpath = std::ffi::CString::new(path.clone()).map_err(|e| err(e.to_string()))?;
+        let flags = libc::O_RDWR | libc::O_CLOEXEC | libc::O_NOFOLLOW;
         // SAFETY: plain syscalls on a path we own; the mapping is checked before use.
-        let base = unsafe {
-            let fd = libc::open(
-                cpath.as_ptr(),
-                libc::O_RDWR | libc::O_CREAT | libc::O_CLOEXEC,
-                0o600,
-            );
+        let (base, created) = unsafe {
+            let mut created = true;
+            let mut fd = libc::open(cpath.as_ptr(), flags | libc::O_CREAT | libc::O_EXCL, 0o600);
+            if fd < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::AlreadyExists
+            {
+                created = false;
+                fd = libc::open(cpath.as_ptr(), flags);
+            }
             if fd < 0 {
                 return Err(err(format!("open: {}", std::io::Error::last_os_error())));
             }
-            // Growing a fresh file zero-fills it, and all-zero is a valid empty ring.
             let mut st: libc::stat = std::mem::zeroed();
-            libc::fstat(fd, &mut st);
-            if (st.st_size as usize) < len_bytes
-                && libc::ftruncate(fd, len_bytes as libc::off_t) != 0
-            {
+            if libc::fstat(fd, &mut st) != 0 {
                 let e = std::io::Error::last_os_error();
                 libc::close(fd);
+                return Err(err(format!("fstat: {e}")));
+            }
+            if !created {
+                let refuse = if st.st_uid != libc::geteuid() {
+                    Some(format!(
+                        "is owned by uid {}, not this user (uid {}): refusing a ring someone else made",
+                        st.st_uid,
+                        libc::geteuid()
+                    ))
+                } else if st.st_mode & 0o022 != 0 {
+                    Some(format!(
+                        "is writable by others (mode {:o}): refusing it",
+                        st.st_mode & 0o777
+                    ))
+                } else if (st.st_size as usize) < len_bytes {
+                    Some(format!(
+                        "is {} bytes, a ring of this layout needs {len_bytes}: cut short, or from another version; remove it",
+                        st.st_size
+                    ))
+                } else {
+                    None
+                };
+                if let Some(reason) = refuse {
+                    libc::close(fd);
+                    return Err(err(format!("exists and {reason}")));
+                }
+            } else if libc::ftruncate(fd, len_bytes as libc::off_t) != 0 {
+                // Growing a fresh file zero-fills it, and all-zero is a valid empty ring.
+                let e = std::io::Error::last_os_error();
+                libc::close(fd);
+                libc::unlink(cpath.as_ptr());
                 return Err(err(format!("ftruncate: {e}")));
             }
             let p = libc::mmap(
@@ -136,7 +204,7 @@ impl<T: Copy> ShmRing<T> {
             if p == libc::MAP_FAILED {
                 return Err(err(format!("mmap: {}", std::io::Error::last_os_error())));
             }
-            p.cast::<AtomicU64>()
+            (p.cast::<AtomicU64>(), created)
         };
         let ring = Self {
             map: Mapping { base, len_bytes },
@@ -144,18 +212,31 @@ impl<T: Copy> ShmRing<T> {
             slot_words,
             _t: PhantomData,
         };
-        // Header: magic, slot words, capacity; whoever comes first writes them.
-        let geometry = [MAGIC, slot_words as u64, capacity as u64];
-        for (i, want) in geometry.iter().enumerate() {
+        // Header: magic, slot words, capacity, (write index), sample size, type hash. The
+        // creator writes them; an opener may race it and see zeros for a moment, so each word
+        // is settled with a compare-exchange from zero.
+        let geometry = [
+            (0, MAGIC),
+            (1, slot_words as u64),
+            (2, capacity as u64),
+            (4, size as u64),
+            (5, type_hash::<T>()),
+        ];
+        for (i, want) in geometry {
             match ring
                 .word(i)
-                .compare_exchange(0, *want, Ordering::AcqRel, Ordering::Acquire)
+                .compare_exchange(0, want, Ordering::AcqRel, Ordering::Acquire)
             {
                 Ok(_) => {}
-                Err(have) if have == *want => {}
+                Err(have) if have == want => {}
                 Err(have) => {
                     return Err(err(format!(
-                        "exists with a different layout (header word {i} is {have:#x}, expected {want:#x}): a stale file from another version? remove it"
+                        "exists with a different layout (header word {i} is {have:#x}, expected {want:#x}{}): another sample type, capacity or version? remove it",
+                        if created {
+                            ""
+                        } else {
+                            "; sample size and type are words 4 and 5"
+                        }
                     )));
                 }
             }
@@ -204,7 +285,7 @@ impl<T: Copy> ShmRing<T> {
     }
 }
 
-impl<T: Copy> RingReader<T> {
+impl<T: Pod> RingReader<T> {
     /// Appends one sample (a reader may write too, e.g. a bus endpoint). allocates: no.
     pub fn push(&self, value: &T) {
         self.ring.push(value);
@@ -260,6 +341,18 @@ mod tests {
         b: [f64; 5],
         c: u8,
     }
+    // SAFETY: integers and floats only.
+    unsafe impl Pod for S {}
+
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    #[repr(C)]
+    struct Other {
+        a: u64,
+        b: [f64; 5],
+        c: u8,
+    }
+    // SAFETY: integers and floats only.
+    unsafe impl Pod for Other {}
 
     fn s(a: u64) -> S {
         S {
@@ -325,9 +418,53 @@ mod tests {
     #[test]
     fn a_ring_opened_with_another_layout_is_refused() {
         let (i, n) = name("layout");
-        let _a = ShmRing::<S>::open(&i, &n, 8).unwrap();
-        let e = ShmRing::<S>::open(&i, &n, 16).err().unwrap();
+        let _a = ShmRing::<S>::open(&i, &n, 16).unwrap();
+        let e = ShmRing::<S>::open(&i, &n, 8).err().unwrap();
         assert!(e.reason.contains("different layout"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_ring_of_another_sample_type_of_the_same_size_is_refused() {
+        let (i, n) = name("type");
+        let _a = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        let e = ShmRing::<Other>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("header word 5"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_file_cut_short_or_writable_by_others_is_refused() {
+        let (i, n) = name("short");
+        let path = ring_path(&i, &n);
+        let a = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        drop(a);
+        let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.set_len(64).unwrap();
+        let e = ShmRing::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("cut short"), "{e}");
+        remove_rings(&i);
+        let _a = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o666)).unwrap();
+        let e = ShmRing::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("writable by others"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_file_another_user_made_is_refused() {
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } != 0 {
+            eprintln!("skipped: needs root to give a file to another user");
+            return;
+        }
+        let (i, n) = name("owner");
+        let path = ring_path(&i, &n);
+        let _a = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        std::os::unix::fs::chown(&path, Some(65534), Some(65534)).unwrap();
+        let e = ShmRing::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("owned by uid 65534"), "{e}");
         remove_rings(&i);
     }
 

@@ -166,11 +166,72 @@ pub struct BoardRace {
 /// (see `keel_daemon`).
 pub fn node(instance: &str) -> Result<Node<ipc::Service>, IpcError> {
     let config = iceoryx_config(instance).map_err(|e| ipc_err("config", instance, e))?;
-    NodeBuilder::new()
+    guard_global_mgmt(instance)?;
+    let node = NodeBuilder::new()
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| ipc_err("node", instance, e))
+        .map_err(|e| ipc_err("node", instance, e))?;
+    guard_global_mgmt(instance)?;
+    Ok(node)
+}
+
+/// iceoryx2 0.10 keeps a node counter per instance in a small file in `/dev/shm`
+/// (`…_node.<version>.global_mgmt`) that it creates with mode 0666 and no way to configure
+/// it: anyone could write it and stop every process of the instance from creating a node. So
+/// before and after a node is made: a counter file someone else owns is refused (an error
+/// naming it), and our own is made 0600. (Between its creation and the chmod a few microseconds
+/// pass; an attacker must have it open by then.)
+fn guard_global_mgmt(instance: &str) -> Result<(), IpcError> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    for path in global_mgmt_files(instance) {
+        let Ok(meta) = std::fs::symlink_metadata(&path) else {
+            continue;
+        };
+        let refuse = |why: String| {
+            ipc_err(
+                "node counter file",
+                instance,
+                std::io::Error::other(format!("{}: {why}", path.display())),
+            )
+        };
+        if meta.uid() != me {
+            return Err(refuse(format!(
+                "owned by uid {}, not this user (uid {me}): another user made this instance's iceoryx2 counter; remove it",
+                meta.uid()
+            )));
+        }
+        if meta.mode() & 0o077 != 0 {
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))
+                .map_err(|e| refuse(format!("cannot make it 0600: {e}")))?;
+        }
+    }
+    Ok(())
+}
+
+/// The iceoryx2 node-counter files of `instance` in `/dev/shm` (see [`guard_global_mgmt`]).
+pub fn global_mgmt_files(instance: &str) -> Vec<std::path::PathBuf> {
+    let prefix = format!("keel_{instance}_");
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return Vec::new();
+    };
+    dir.flatten()
+        .filter(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            // `keel_<instance>_<40 hex digits>_node.<version>.global_mgmt`: the hex digits keep
+            // instance `a` from matching instance `a_b`'s file.
+            name.strip_prefix(&prefix).is_some_and(|rest| {
+                rest.len() > 46
+                    && rest.as_bytes()[..40].iter().all(u8::is_ascii_hexdigit)
+                    && rest[40..].starts_with("_node.")
+                    && rest.ends_with(".global_mgmt")
+            })
+        })
+        .map(|e| e.path())
+        .collect()
 }
 
 /// What [`clean_dead_nodes`] did.

@@ -87,6 +87,7 @@ pub struct PlantParams {
     /// Lean from the stance centre beyond which the robot has fallen, degrees (default 30).
     pub fall_lean_deg: f64,
     /// Initial horizontal CoM offset from the midpoint of the ankles, world x, y, m (default 0).
+    #[serde(deserialize_with = "keel_robot::exact_array")]
     pub initial_com_offset_m: [f64; 2],
     /// A foot lifts off once its commanded sole is higher than this above the ground while the
     /// other foot is in contact, m (default 0.01).

@@ -55,6 +55,7 @@ struct PushSpec {
     kind: PushKind,
     start_s: f64,
     duration_s: Option<f64>,
+    #[serde(deserialize_with = "keel_robot::exact_array")]
     force_n: [f64; 2],
     frequency_hz: Option<f64>,
     seed: Option<u64>,

@@ -61,6 +61,9 @@ pub enum PlantError {
     /// The frame log.
     #[error("frame log: {0}")]
     Io(#[from] std::io::Error),
+    /// A configured SocketCAN interface is not a vcan.
+    #[error("plant: refusing bus interface {0}")]
+    NotVcan(String),
 }
 
 /// The simulated robot behind its drivers: what the plant process runs, without the bus loop.
@@ -344,6 +347,11 @@ pub fn run(
     }
     let mut buses = Vec::with_capacity(robot.buses.len());
     for b in &robot.buses {
+        // Emulated drivers answer every command: on a bus with real motors they would answer
+        // for them. Only a virtual CAN bus is simulated on.
+        if !b.interface.starts_with("shm:") {
+            keel_hal::bus::link::require_vcan(&b.interface).map_err(PlantError::NotVcan)?;
+        }
         let mut bus = AnyBus::open(&b.interface, &opts.instance)?;
         bus.set_wakeups(opts.clock == Clock::RealTime);
         buses.push(bus);
@@ -450,7 +458,7 @@ fn run_lockstep(
         last_batch = batch.batch;
         serve_received(plant, buses);
         // The announced frames, which may trail the hand-off by a moment on SocketCAN.
-        let guard = taken + guard_ns;
+        let guard = taken.saturating_add(guard_ns);
         while plant.received() & batch.joint_mask != batch.joint_mask
             && ipc_types::monotonic_ns() < guard
             && !keel_daemon::terminate_requested()

@@ -121,7 +121,7 @@ pub fn shm_buses(instance: &str) -> Vec<String> {
 }
 
 /// What a reader takes from a ring, and what it lost by falling a whole ring behind.
-pub struct Stream<T: Copy> {
+pub struct Stream<T: ipc_types::ring::Pod> {
     reader: RingReader<T>,
     /// Samples lost so far.
     pub lost: u64,
@@ -129,7 +129,7 @@ pub struct Stream<T: Copy> {
     pub taken: u64,
 }
 
-impl<T: Copy> Stream<T> {
+impl<T: ipc_types::ring::Pod> Stream<T> {
     /// A reader of ring `name` (created when absent: open only rings that exist or will).
     pub fn open(instance: &str, name: &str, capacity: usize) -> anyhow::Result<Self> {
         Ok(Self {

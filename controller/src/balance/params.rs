@@ -106,6 +106,7 @@ pub struct BalanceParams {
     pub cop_margin_m: f64,
     /// Rest point (CoM and ZMP at rest) relative to the midpoint of the ankles, support frame,
     /// m. Default `[0, 0]`.
+    #[serde(deserialize_with = "keel_robot::exact_array")]
     pub rest_offset_m: [f64; 2],
     /// Stance PD gains.
     pub stance_gains: StanceGains,
@@ -133,7 +134,7 @@ impl Default for BalanceParams {
     fn default() -> Self {
         Self {
             kind: ControllerKind::Lqr,
-            rate_hz: 1000.0,
+            rate_hz: keel_robot::DEFAULT_RATE_HZ,
             q_position: 15.0,
             q_velocity: 1.0,
             r_zmp: 10.0,
@@ -165,13 +166,24 @@ impl BalanceParams {
     pub fn from_robot(robot: &RobotConfig) -> Result<Self, ConfigError> {
         let p: Self = parse_section(&robot.controller, "controller", &robot.origin)?;
         p.validate(robot)?;
+        if let Some(hal) = robot.section_rate_hz("hal")
+            && hal != p.rate_hz
+        {
+            return Err(Fields::new(&robot.origin, "controller").error(
+                "rate_hz",
+                format!(
+                    "{} Hz differs from hal.rate_hz = {hal} Hz: there is one control rate, the controller ticks at the rate the hal cycles",
+                    p.rate_hz
+                ),
+            ));
+        }
         Ok(p)
     }
 
     /// Checks the values against each other and against the robot. Errors name the field.
     pub fn validate(&self, robot: &RobotConfig) -> Result<(), ConfigError> {
         let f = Fields::new(&robot.origin, "controller");
-        f.positive("rate_hz", self.rate_hz)?;
+        f.within("rate_hz", self.rate_hz, 100.0, 10_000.0, "Hz")?;
         f.positive("r_zmp", self.r_zmp)?;
         f.positive("velocity_cutoff_hz", self.velocity_cutoff_hz)?;
         f.non_negative("q_velocity", self.q_velocity)?;

@@ -797,8 +797,18 @@ fn telemetry_fills_the_wire_fields() {
 }
 
 fn with_controller(section: &str) -> Result<BalanceParams, ConfigError> {
-    let text =
-        keel_robot::REFERENCE_ROBOT_TOML.replacen("[controller]\nrate_hz = 1000.0", section, 1);
+    with_rate_and_controller(1000.0, section)
+}
+
+/// The reference robot with the hal at `hal_rate_hz` and `section` as its `[controller]`.
+fn with_rate_and_controller(hal_rate_hz: f64, section: &str) -> Result<BalanceParams, ConfigError> {
+    let text = keel_robot::REFERENCE_ROBOT_TOML
+        .replacen("[controller]\nrate_hz = 1000.0", section, 1)
+        .replacen(
+            "[hal]\nrate_hz = 1000.0",
+            &format!("[hal]\nrate_hz = {hal_rate_hz:?}"),
+            1,
+        );
     assert_ne!(
         text,
         keel_robot::REFERENCE_ROBOT_TOML,
@@ -836,7 +846,8 @@ fn params_default_to_the_documented_values() {
 
 #[test]
 fn params_parse_every_field() {
-    let p = with_controller(
+    let p = with_rate_and_controller(
+        500.0,
         "[controller]\nrate_hz = 500.0\nq_position = 50.0\nq_velocity = 2.0\nr_zmp = 20.0\nstale_ticks = 5\n\
          velocity_cutoff_hz = 10.0\nvelocity_source = \"joint_velocities\"\ncop_margin_m = 0.01\n\
          rest_offset_m = [0.02, -0.01]\n[controller.realtime]\nfifo_priority = 10\ncpu = 1\n[controller.stance_gains.knee]\nkp_nm_per_rad = 300.0\nkd_nm_s_per_rad = 2.0",
@@ -885,7 +896,18 @@ fn params_errors_name_the_field() {
         (
             "[controller]\nrate_hz = 0.0",
             "controller.rate_hz",
-            "positive",
+            "must lie in [100, 10000]",
+        ),
+        (
+            // Once reported as a Kalman-gain failure of the observer.
+            "[controller]\nrate_hz = 1e9",
+            "controller.rate_hz",
+            "must lie in [100, 10000]",
+        ),
+        (
+            "[controller]\nrate_hz = 500.0",
+            "controller.rate_hz",
+            "differs from hal.rate_hz = 1000",
         ),
         ("[controller]\nr_zmp = -1.0", "controller.r_zmp", "positive"),
         (

@@ -6,6 +6,7 @@
 //! Both are non-blocking and expose a file descriptor, so a [`BusSet`] can wait on all of them at
 //! once with `ppoll` until a deadline.
 
+pub mod link;
 pub mod shm;
 pub mod socketcan;
 

@@ -43,6 +43,9 @@ pub struct ShmFrame {
     pub data: [u8; 8],
 }
 
+// SAFETY: repr(C), integers only; `len` beyond 8 is refused where a frame is rebuilt.
+unsafe impl ipc_types::ring::Pod for ShmFrame {}
+
 /// One endpoint on an emulated bus.
 pub struct ShmBus {
     interface: String,

@@ -16,7 +16,30 @@ use std::path::Path;
 
 use ipc_types::MAX_JOINTS;
 
+/// The control rate when `[hal] rate_hz` / `[controller] rate_hz` do not say, Hz. There is one
+/// control rate: the hal cycles and the controller ticks at it, and each daemon checks that the
+/// other's section says the same ([`RobotConfig::section_rate_hz`]).
+pub const DEFAULT_RATE_HZ: f64 = 1000.0;
+
+/// Most `[[bus]]` entries a robot may have (the hal waits on all of them in one poll set).
+pub const MAX_BUSES: usize = 16;
+
 pub mod check;
+
+/// Reads a config array of exactly `N` numbers: `#[serde(deserialize_with =
+/// "keel_robot::exact_array")]`. serde's own `[f64; N]` takes the first `N` elements of a
+/// longer array and ignores the rest (`[0.5, -0.5, 7.0]` would pass as `[0.5, -0.5]`); this
+/// one reads the whole array and rejects any other length, naming how many it got.
+pub fn exact_array<'de, D, const N: usize>(d: D) -> Result<[f64; N], D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    let v = Vec::<f64>::deserialize(d)?;
+    let len = v.len();
+    v.try_into().map_err(|_| {
+        serde::de::Error::invalid_length(len, &format!("an array of {N} numbers").as_str())
+    })
+}
 
 /// The reference biped (12 joints, four 1 Mbit/s buses of three joints), the default config.
 pub const REFERENCE_ROBOT_TOML: &str = include_str!("../../../config/reference-robot.toml");
@@ -253,6 +276,7 @@ struct JointSpec {
     direction: f64,
     #[serde(default)]
     zero_offset_rad: f64,
+    #[serde(deserialize_with = "exact_array")]
     position_limits_rad: [f64; 2],
     torque_cap_nm: f64,
 }
@@ -364,6 +388,49 @@ impl RobotConfig {
         validate(spec, origin)
     }
 
+    /// A 32-bit fingerprint (FNV-1a) of what the controller and the hal must agree on: the
+    /// geometry, each joint in wire order (name, leg, place, motor model, limits, torque cap) and
+    /// the control rate. Bus interfaces, CAN ids, directions and offsets are left out: they are
+    /// the hal's business, and `keel sim` moves the interfaces onto its own bus. Both daemons put
+    /// it in the wire contract's samples; a peer with another fingerprint runs another robot.
+    pub fn fingerprint(&self) -> u32 {
+        let mut text = format!("{:?}", self.geometry);
+        for j in &self.joints {
+            text.push_str(&format!(
+                "|{}:{:?}:{:?}:{}:{:?}:{:?}:{:?}",
+                j.name,
+                j.leg,
+                j.kind,
+                j.motor.name,
+                j.position_min_rad,
+                j.position_max_rad,
+                j.torque_cap_nm
+            ));
+        }
+        for section in ["hal", "controller"] {
+            text.push_str(&format!("|{:?}", self.section_rate_hz(section)));
+        }
+        text.bytes().fold(0x811c_9dc5_u32, |h, b| {
+            (h ^ u32::from(b)).wrapping_mul(0x0100_0193)
+        })
+    }
+
+    /// The `rate_hz` a daemon's section (`hal`, `controller`) says, or [`DEFAULT_RATE_HZ`]
+    /// (`None` when it is not a number: the section's own parse reports that).
+    pub fn section_rate_hz(&self, section: &str) -> Option<f64> {
+        let table = match section {
+            "hal" => &self.hal,
+            "controller" => &self.controller,
+            _ => &self.plant,
+        };
+        match table.get("rate_hz") {
+            None => Some(DEFAULT_RATE_HZ),
+            Some(toml::Value::Float(v)) => Some(*v),
+            Some(toml::Value::Integer(v)) => Some(*v as f64),
+            Some(_) => None,
+        }
+    }
+
     /// Index of the joint of `kind` on `leg`.
     pub fn joint_index(&self, leg: Leg, kind: JointKind) -> usize {
         self.leg_joints[leg as usize][kind as usize]
@@ -404,20 +471,28 @@ fn positive(origin: &str, field: &str, v: f64) -> Result<(), ConfigError> {
 
 fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
     let g = &spec.robot;
-    for (f, v) in [
-        ("robot.mass_kg", g.mass_kg),
-        ("robot.com_height_m", g.com_height_m),
-        ("robot.gravity_m_s2", g.gravity_m_s2),
-        ("robot.hip_width_m", g.hip_width_m),
-        ("robot.thigh_length_m", g.thigh_length_m),
-        ("robot.shank_length_m", g.shank_length_m),
-        ("robot.ankle_height_m", g.ankle_height_m),
-        ("robot.sole.front_m", g.sole.front_m),
-        ("robot.sole.back_m", g.sole.back_m),
-        ("robot.sole.inner_m", g.sole.inner_m),
-        ("robot.sole.outer_m", g.sole.outer_m),
+    // Ranges a legged robot on Earth (or a planet like it) lies in: a value beyond them is a
+    // typo, and reported as such rather than as a failure of some computation downstream.
+    let f = check::Fields::new(origin, "robot");
+    f.within("mass_kg", g.mass_kg, 0.1, 10_000.0, "kg")?;
+    f.within("com_height_m", g.com_height_m, 0.05, 5.0, "m")?;
+    f.within("gravity_m_s2", g.gravity_m_s2, 0.1, 100.0, "m/s²")?;
+    for (name, v) in [
+        ("hip_width_m", g.hip_width_m),
+        ("thigh_length_m", g.thigh_length_m),
+        ("shank_length_m", g.shank_length_m),
+        ("ankle_height_m", g.ankle_height_m),
     ] {
-        positive(origin, f, v)?;
+        f.within(name, v, 1e-3, 5.0, "m")?;
+    }
+    let sole = f.sub("sole");
+    for (name, v) in [
+        ("front_m", g.sole.front_m),
+        ("back_m", g.sole.back_m),
+        ("inner_m", g.sole.inner_m),
+        ("outer_m", g.sole.outer_m),
+    ] {
+        sole.within(name, v, 1e-3, 1.0, "m")?;
     }
     if !(g.com_above_hip_m.is_finite() && g.com_above_hip_m >= 0.0) {
         return Err(ConfigError::new(
@@ -463,6 +538,16 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
             origin,
             "bus",
             "at least one [[bus]] is required",
+        ));
+    }
+    if spec.bus.len() > MAX_BUSES {
+        return Err(ConfigError::new(
+            origin,
+            "bus",
+            format!(
+                "at most {MAX_BUSES} [[bus]] entries, got {}",
+                spec.bus.len()
+            ),
         ));
     }
     let mut bus_names = HashSet::new();
@@ -538,11 +623,16 @@ fn validate(spec: FileSpec, origin: &str) -> Result<RobotConfig, ConfigError> {
                 ),
             ));
         }
-        if !ids.insert((bus, j.can_id)) {
+        // Two [[bus]] entries may name one interface: ids must be unique on the wire.
+        let interface = spec.bus[bus].interface.as_str();
+        if !ids.insert((interface, j.can_id)) {
             return Err(ConfigError::new(
                 origin,
                 f("can_id"),
-                format!("id {} is used twice on bus `{}`", j.can_id, j.bus),
+                format!(
+                    "id {} is used twice on interface `{interface}` (bus `{}`)",
+                    j.can_id, j.bus
+                ),
             ));
         }
         let motor = models
@@ -678,6 +768,91 @@ mod tests {
             assert!(pitch.torque_limit_nm() >= weight * g.sole.front_m.max(g.sole.back_m));
             assert!(roll.torque_limit_nm() >= weight * g.sole.inner_m.max(g.sole.outer_m));
         }
+    }
+
+    #[test]
+    fn more_buses_than_the_hal_can_wait_on_are_refused_naming_the_field() {
+        let extra: String = (0..13)
+            .map(|k| {
+                format!(
+                    "[[bus]]\nname = \"spare{k}\"\ninterface = \"vcan{}\"\nbitrate_bps = 1_000_000\nhost_id = 0\n\n",
+                    10 + k
+                )
+            })
+            .collect();
+        let e = with(
+            "[[bus]]\nname = \"left_hip\"",
+            &format!("{extra}[[bus]]\nname = \"left_hip\""),
+        )
+        .unwrap_err();
+        assert_eq!(e.field, "bus");
+        assert!(e.message.contains("at most 16"), "{e}");
+    }
+
+    #[test]
+    fn arrays_of_another_length_or_with_junk_are_refused_naming_the_field() {
+        for bad in [
+            "position_limits_rad = [-0.5, 0.5, 7.0]",
+            "position_limits_rad = [-0.5]",
+            "position_limits_rad = [-1.0, 0.8, \"junk\", {a=1}]",
+        ] {
+            let e = with("position_limits_rad = [-0.5, 0.5]", bad).unwrap_err();
+            assert!(
+                e.field.contains("position_limits_rad"),
+                "{bad}: {e} (field {})",
+                e.field
+            );
+        }
+    }
+
+    #[test]
+    fn one_can_id_twice_on_one_interface_through_two_bus_entries_is_refused() {
+        // A fifth bus entry on the same wire as `left_hip`, with a joint moved onto it under the
+        // id a `left_hip` joint already has.
+        let text = REFERENCE_ROBOT_TOML
+            .replacen(
+                "[[bus]]\nname = \"left_hip\"",
+                "[[bus]]\nname = \"left_hip_again\"\ninterface = \"vcan0\"\nbitrate_bps = 1_000_000\nhost_id = 0\n\n[[bus]]\nname = \"left_hip\"",
+                1,
+            )
+            .replacen("bus = \"left_lower\"\ncan_id = 4", "bus = \"left_hip_again\"\ncan_id = 1", 1);
+        let e = RobotConfig::from_toml(&text, "t.toml").unwrap_err();
+        assert!(e.field.ends_with("can_id"), "{e}");
+        assert!(e.message.contains("interface `vcan0`"), "{e}");
+    }
+
+    #[test]
+    fn absurd_masses_and_gravities_name_their_field() {
+        for (from, to, field) in [
+            ("mass_kg = 70.0", "mass_kg = 1e308", "robot.mass_kg"),
+            (
+                "gravity_m_s2 = 9.81",
+                "gravity_m_s2 = 1e-300",
+                "robot.gravity_m_s2",
+            ),
+        ] {
+            let e = with(from, to).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+    }
+
+    #[test]
+    fn the_fingerprint_tells_robots_apart_but_not_their_wiring() {
+        let r = RobotConfig::reference();
+        assert_eq!(r.fingerprint(), RobotConfig::reference().fingerprint());
+        // Another bus interface (what keel sim does) is the same robot.
+        let moved = RobotConfig::reference().with_interfaces(|b| format!("shm:{}", b.name));
+        assert_eq!(moved.fingerprint(), r.fingerprint());
+        // Two joints swapped, a limit changed, another rate: another robot.
+        let mut swapped = RobotConfig::reference();
+        swapped.joints.swap(0, 1);
+        assert_ne!(swapped.fingerprint(), r.fingerprint());
+        let mut limit = RobotConfig::reference();
+        limit.joints[3].position_max_rad += 0.01;
+        assert_ne!(limit.fingerprint(), r.fingerprint());
+        let mut rate = RobotConfig::reference();
+        rate.hal.insert("rate_hz".into(), toml::Value::Float(500.0));
+        assert_ne!(rate.fingerprint(), r.fingerprint());
     }
 
     #[test]

@@ -315,6 +315,9 @@ enum End {
     Failed(String),
 }
 
+/// Simulated time a run goes on after the controller faulted, s.
+const FAULT_SETTLE_S: f64 = 1.5;
+
 /// Watches the run until it is decided, showing a status line on a terminal.
 fn watch(
     setup: &Setup,
@@ -337,12 +340,14 @@ fn watch(
         if sim_t >= setup.duration_s - 1e-9 {
             return Ok(End::Decided);
         }
-        // A fault that lasts 0.2 s of simulated time decides the run, as a fall does half a
-        // second after it (the controller then goes quiet and the hal damps).
+        // A fault decides the run, as a fall does half a second after it. After a fault the
+        // controller goes quiet and the hal damps: the robot goes down in well under a second,
+        // so the run goes on for FAULT_SETTLE_S to report the fall that follows (or that the
+        // robot did not fall), not the moment the fault began.
         if let (Some(te), Some(tr)) = (monitor.last_tel, monitor.last_truth) {
             if te.mode == ipc_types::ControllerMode::Fault as u32 {
                 let since = *fault_since.get_or_insert(tr.sim_time_s);
-                if tr.sim_time_s >= since + 0.2 {
+                if tr.sim_time_s >= since + FAULT_SETTLE_S {
                     return Ok(End::Decided);
                 }
             } else {
@@ -459,6 +464,10 @@ pub fn run(args: &SimArgs) -> anyhow::Result<SimReport> {
     let wall_s = started.elapsed().as_secs_f64();
     let recorded = recording.map(|r| r.finish()).transpose();
     ipc_types::ring::remove_rings(&setup.instance);
+    // iceoryx2 leaves its node counter behind; every daemon of the instance is gone.
+    for f in ipc_types::services::global_mgmt_files(&setup.instance) {
+        let _ = std::fs::remove_file(f);
+    }
     if !args.json && !args.quiet {
         eprintln!();
     }
@@ -579,6 +588,13 @@ fn choose_bus(
         .filter(|b| !b.interface.starts_with("shm:") && !interface_exists(&b.interface))
         .map(|b| b.interface.as_str())
         .collect();
+    // The simulator never drives a real bus: interfaces that exist must be vcans.
+    let real: Vec<String> = robot
+        .buses
+        .iter()
+        .filter(|b| !b.interface.starts_with("shm:") && interface_exists(&b.interface))
+        .filter_map(|b| keel_hal::bus::link::require_vcan(&b.interface).err())
+        .collect();
     let use_socketcan = match choice {
         BusChoice::Shm => false,
         BusChoice::Socketcan => {
@@ -588,9 +604,12 @@ fn choose_bus(
                     missing.join(", ")
                 );
             }
+            if !real.is_empty() {
+                bail!("--bus socketcan: {}", real.join("; "));
+            }
             true
         }
-        BusChoice::Auto => all_socketcan && missing.is_empty(),
+        BusChoice::Auto => all_socketcan && missing.is_empty() && real.is_empty(),
     };
     let names: Vec<&str> = robot
         .buses
@@ -613,6 +632,8 @@ fn choose_bus(
     }
     let line = if use_socketcan {
         format!("bus: SocketCAN on {}", names.join(", "))
+    } else if !real.is_empty() && choice == BusChoice::Auto {
+        format!("bus: shared-memory CAN emulation ({})", real.join("; "))
     } else if missing.is_empty() || choice == BusChoice::Shm {
         format!("bus: shared-memory CAN emulation ({})", names.join(", "))
     } else {

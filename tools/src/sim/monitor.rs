@@ -12,7 +12,11 @@ use keel_robot::Geometry;
 use serde::Serialize;
 
 /// Takes every sample waiting in `reader`, counting the ones it fell too far behind to get.
-fn drain<T: Copy>(reader: &mut RingReader<T>, lost: &mut u64, mut take: impl FnMut(T)) {
+fn drain<T: ipc_types::ring::Pod>(
+    reader: &mut RingReader<T>,
+    lost: &mut u64,
+    mut take: impl FnMut(T),
+) {
     loop {
         match reader.pop() {
             Pop::Sample(s) => take(s),

@@ -10,6 +10,7 @@ pub mod lipm;
 pub mod lqr;
 pub mod mpc;
 pub mod observer;
+pub mod preview;
 pub mod robust;
 pub mod run;
 pub mod stepping;

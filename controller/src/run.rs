@@ -5,7 +5,7 @@
 //! stops arriving or reports stale joints makes the loop hold its last command and report, rather
 //! than act on old data; the hal's watchdog takes over if the controller itself goes silent.
 //!
-//! With `kind = "mpc"` a second thread solves the MPC (a solve takes tens of microseconds to
+//! With `kind = "mpc"` or `walking.planner = "mpc"` a second thread solves the MPC (a solve takes tens of microseconds to
 //! milliseconds, and clarabel, when chosen, allocates in `solve()`, so it never runs on the tick
 //! thread). The tick thread hands it the current problem every `rate_hz / mpc.rate_hz` ticks
 //! and reads back the newest plan through two triple buffers
@@ -17,6 +17,7 @@
 
 use crate::balance::{BalanceController, BalanceParams, ControllerKind};
 use crate::mpc::{Mpc, MpcInput, MpcPlan, MpcStatus};
+use crate::walk::WalkPlanner;
 use ipc_types::ring::ShmRing;
 use ipc_types::services as svc;
 use ipc_types::{
@@ -101,6 +102,8 @@ pub struct MpcWorker {
     requests: triple_buffer::Output<MpcRequest>,
     replies: triple_buffer::Input<MpcReply>,
     mpc: Mpc,
+    /// The walking MPC (`walking.planner = "mpc"`: the walking weights), for walking problems.
+    walk_mpc: Option<Mpc>,
     last_seq: u64,
     /// The thread that built the link (the tick thread), woken after each reply.
     tick_thread: std::thread::Thread,
@@ -117,6 +120,13 @@ pub fn mpc_link(
 ) -> Result<(MpcLink, MpcWorker), crate::mpc::MpcError> {
     let g = &robot.geometry;
     let mpc = Mpc::new(&params.mpc, g.com_height_m, g.gravity_m_s2, g.mass_kg)?;
+    let walk_mpc = match params.walking.planner {
+        WalkPlanner::Mpc => {
+            let walk = params.walking.mpc.apply(&params.mpc);
+            Some(Mpc::new(&walk, g.com_height_m, g.gravity_m_s2, g.mass_kg)?)
+        }
+        _ => None,
+    };
     let (req_in, req_out) = triple_buffer::triple_buffer(&MpcRequest::default());
     let (rep_in, rep_out) = triple_buffer::triple_buffer(&MpcReply::default());
     let decimation = (params.rate_hz / params.mpc.rate_hz).round().max(1.0) as u64;
@@ -134,6 +144,7 @@ pub fn mpc_link(
             requests: req_out,
             replies: rep_in,
             mpc,
+            walk_mpc,
             last_seq: 0,
             tick_thread: std::thread::current(),
         },
@@ -150,7 +161,11 @@ impl MpcWorker {
         }
         self.last_seq = req.seq;
         let t0 = ipc_types::monotonic_ns();
-        let plan = self.mpc.solve(&req.input);
+        let mpc = match self.walk_mpc.as_mut() {
+            Some(walk) if req.input.walking => walk,
+            _ => &mut self.mpc,
+        };
+        let plan = mpc.solve(&req.input);
         let wall_ns = ipc_types::monotonic_ns() - t0;
         self.replies.write(MpcReply {
             seq: req.seq,
@@ -573,7 +588,7 @@ pub fn run(robot: &RobotConfig, opts: &Options) -> Result<(), RunError> {
             .map_err(RunError::Thread)?
     };
     let mut worker_thread = None;
-    if params.kind == ControllerKind::Mpc {
+    if params.kind == ControllerKind::Mpc || params.walking.planner == WalkPlanner::Mpc {
         let (mut link, worker) = mpc_link(robot, &params)?;
         let stop = stop.clone();
         let rt = params.mpc.realtime.clone();

@@ -127,6 +127,88 @@ pub struct WalkParams {
     /// `fast`; a config's list replaces them.
     #[serde(rename = "gait")]
     pub gaits: Vec<Gait>,
+    /// What plans the CoM while walking (docs/walking.md, *Planners*). Default
+    /// `capture-point`.
+    pub planner: WalkPlanner,
+    /// Kajita's preview control (`planner = "preview"`).
+    pub preview: crate::preview::PreviewParams,
+    /// The walking MPC's weights (`planner = "mpc"`; the rest of its settings are
+    /// `[controller.mpc]`'s).
+    pub mpc: WalkMpcWeights,
+}
+
+/// What plans the CoM while walking (`[controller.walking] planner`); the footholds come from
+/// the capture-point rule in every case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WalkPlanner {
+    /// The CoP at the stance ankle plus capture-point feedback in single support, gliding to
+    /// the landed ankle in double support (default).
+    #[default]
+    CapturePoint,
+    /// Kajita's preview control of the ZMP along the planned supports ([`crate::preview`]).
+    Preview,
+    /// The ZMP MPC with each knot's support polygon from the planned footsteps.
+    Mpc,
+}
+
+impl WalkPlanner {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            WalkPlanner::CapturePoint => "capture-point",
+            WalkPlanner::Preview => "preview",
+            WalkPlanner::Mpc => "mpc",
+        }
+    }
+}
+
+/// The walking MPC's weights, `[controller.walking.mpc]` (Wieber-style: jerk, velocity error,
+/// ZMP-centre error; the CoM position is free by default).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WalkMpcWeights {
+    /// Weight of the squared jerk, 1/(m/s³)². Must be > 0. Default 1e-5.
+    pub weight_jerk: f64,
+    /// Weight of the squared error from the commanded velocity, 1/(m/s)². Default 1.
+    pub weight_velocity: f64,
+    /// Weight of the squared distance of the ZMP from the centre of the planned support,
+    /// 1/m². Default 100.
+    pub weight_zmp: f64,
+    /// Weight of the squared CoM position error from the ZMP reference, 1/m². Default 0.
+    pub weight_position: f64,
+}
+
+impl Default for WalkMpcWeights {
+    fn default() -> Self {
+        Self {
+            weight_jerk: 1e-5,
+            weight_velocity: 1.0,
+            weight_zmp: 100.0,
+            weight_position: 0.0,
+        }
+    }
+}
+
+impl WalkMpcWeights {
+    /// `mpc` with these weights. allocates: yes (start-up).
+    pub fn apply(&self, mpc: &crate::mpc::MpcParams) -> crate::mpc::MpcParams {
+        crate::mpc::MpcParams {
+            weight_jerk: self.weight_jerk,
+            weight_velocity: self.weight_velocity,
+            weight_zmp: self.weight_zmp,
+            weight_position: self.weight_position,
+            ..mpc.clone()
+        }
+    }
+
+    fn validate(&self, f: &Fields) -> Result<(), ConfigError> {
+        f.positive("weight_jerk", self.weight_jerk)?;
+        f.non_negative("weight_velocity", self.weight_velocity)?;
+        f.non_negative("weight_zmp", self.weight_zmp)?;
+        f.non_negative("weight_position", self.weight_position)?;
+        Ok(())
+    }
 }
 
 impl Default for WalkParams {
@@ -144,6 +226,9 @@ impl Default for WalkParams {
                 Gait::new("walk", 1.25, 0.2, 0.10, 0.375, 0.15, 0.075, 0.4),
                 Gait::new("fast", 1.5, 0.2, 0.08, 0.45, 0.15, 0.09, 0.4),
             ],
+            planner: WalkPlanner::default(),
+            preview: crate::preview::PreviewParams::default(),
+            mpc: WalkMpcWeights::default(),
         }
     }
 }
@@ -156,6 +241,8 @@ impl WalkParams {
         f.positive("stop_speed_m_s", self.stop_speed_m_s)?;
         f.non_negative("dcm_gain_per_s", self.dcm_gain_per_s)?;
         f.positive("max_command_rate_rad_s", self.max_command_rate_rad_s)?;
+        self.preview.validate(&f.sub("preview"))?;
+        self.mpc.validate(&f.sub("mpc"))?;
         if self.gaits.is_empty() || self.gaits.len() > MAX_GAITS {
             return Err(f.error(
                 "gait",

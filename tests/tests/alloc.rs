@@ -6,6 +6,7 @@
 use ipc_types::ring::ShmRing;
 use ipc_types::services as svc;
 use ipc_types::{ControllerTelemetry, JointCommandSample, JointStateSample};
+use keel_controller::walk::WalkPlanner;
 use keel_hal::bus::shm::ShmBus;
 use keel_hal::bus::{BusSet, CanBus};
 use keel_hal::config::HalConfig;
@@ -82,7 +83,19 @@ fn nominal(robot: &RobotConfig, j: &keel_robot::Joint) -> f64 {
 
 #[test]
 fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
-    ten_thousand_ticks(false);
+    ten_thousand_ticks(Mode::Plain);
+}
+
+/// What the controller runs in [`ten_thousand_ticks`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Mode {
+    /// The LQR, standing.
+    Plain,
+    /// `kind = "mpc"` and a scripted foot lift.
+    MpcLift,
+    /// Walking on a velocity command (re-sent every 0.1 s on the tick thread) with this
+    /// planner; with `mpc` the MPC thread solves the walking problems.
+    Walking(WalkPlanner),
 }
 
 /// With `kind = "mpc"` the MPC thread solves (allocating only with `solver = "clarabel"`)
@@ -90,10 +103,26 @@ fn hal_cycle_and_controller_tick_allocate_nothing_over_10000_ticks() {
 /// the weight shift, the swing and the touchdown. The tick thread still allocates nothing.
 #[test]
 fn controller_tick_with_the_mpc_thread_and_a_foot_lift_allocates_nothing() {
-    ten_thousand_ticks(true);
+    ten_thousand_ticks(Mode::MpcLift);
 }
 
-fn ten_thousand_ticks(mpc: bool) {
+/// Walking with each planner: the support plan, the preview servo's steps and the walking MPC's
+/// problems (built on the tick thread, solved on the MPC thread) allocate nothing on the tick.
+/// These drivers report the standing posture whatever they are told, so each weight shift times
+/// out into a walking step whose foot "lands" half way through; the walk goes on stepping.
+#[test]
+fn controller_tick_walking_with_each_planner_allocates_nothing() {
+    for planner in [
+        WalkPlanner::CapturePoint,
+        WalkPlanner::Preview,
+        WalkPlanner::Mpc,
+    ] {
+        ten_thousand_ticks(Mode::Walking(planner));
+    }
+}
+
+fn ten_thousand_ticks(mode: Mode) {
+    let mpc = matches!(mode, Mode::MpcLift | Mode::Walking(WalkPlanner::Mpc));
     let instance = keel_tests::unique_instance("alloc");
     let robot = RobotConfig::reference().with_interfaces(|b| format!("shm:{}", b.interface));
     let stop = Arc::new(AtomicBool::new(false));
@@ -119,7 +148,10 @@ fn ten_thousand_ticks(mpc: bool) {
     // controller side
     let mut params = keel_controller::balance::BalanceParams::from_robot(&robot).unwrap();
     let mut worker = None;
-    if mpc {
+    if let Mode::Walking(planner) = mode {
+        params.walking.planner = planner;
+    }
+    if mode == Mode::MpcLift {
         params.kind = keel_controller::balance::ControllerKind::Mpc;
         params.foot_lift = Some(keel_controller::balance::FootLift {
             leg: keel_robot::Leg::Left,
@@ -130,6 +162,12 @@ fn ten_thousand_ticks(mpc: bool) {
         });
     }
     let mut tick = keel_controller::run::Tick::new(&robot, &params).unwrap();
+    let (mut commands, command_output) =
+        triple_buffer::triple_buffer(&ipc_types::VelocityCommand::default());
+    tick.attach_commands(command_output);
+    let walking = matches!(mode, Mode::Walking(_));
+    let mut walking_ticks = 0u32;
+    let mut plan_ticks = 0u64;
     if mpc {
         let (mut link, w) = keel_controller::run::mpc_link(&robot, &params).unwrap();
         let s = stop.clone();
@@ -178,6 +216,19 @@ fn ten_thousand_ticks(mpc: bool) {
 
     // The same calls the hal's and the controller's process loops make per tick.
     let mut one_tick = |seq: &mut u64| {
+        // A teleop's 10 Hz re-sends (each a new sequence number: a repeat is ignored).
+        if walking && (*seq).is_multiple_of(100) {
+            commands.write(ipc_types::VelocityCommand {
+                header: ipc_types::Header {
+                    seq: *seq / 100 + 1,
+                    stamp_ns: 0,
+                },
+                vx_m_s: 0.3,
+                gait: ipc_types::gait_name("walk").unwrap(),
+                source_id: 1,
+                ..Default::default()
+            });
+        }
         // hal: newest command, one cycle, publish the state.
         let t0 = ipc_types::monotonic_ns();
         svc::wait_until(&cmd_listen, ipc_types::monotonic_ns());
@@ -207,8 +258,10 @@ fn ten_thousand_ticks(mpc: bool) {
             cmd_pub.write(*tick.command(*seq, ipc_types::monotonic_ns()));
             let _ = cmd_notify.notify();
         }
+        walking_ticks += tick.robot_state().walking;
         let t = tick.telemetry_mut();
         phases_seen[(t.phase as usize).min(3)] = true;
+        plan_ticks = t.mpc_solves;
         tel_pub.push(t);
         state
     };
@@ -249,7 +302,18 @@ fn ten_thousand_ticks(mpc: bool) {
         ipc_types::ControllerMode::from_u32(tick.telemetry_mut().mode),
         ipc_types::ControllerMode::Balancing
     );
-    if mpc {
+    if walking {
+        // The walk started (after the 3 s shift timeout) and went on to the end.
+        assert!(
+            walking_ticks > 5_000,
+            "{mode:?}: {walking_ticks} walking ticks"
+        );
+        assert_eq!(tick.robot_state().walking, 1, "{mode:?}");
+        if mpc {
+            assert!(plan_ticks >= 1_000, "{mode:?}: {plan_ticks} solves");
+        }
+    }
+    if mode == Mode::MpcLift {
         let t = tick.telemetry_mut();
         // One problem every 10th tick, each answered before the next tick: about 1 020 solves,
         // and the LQR stood in only until the first plan arrived.
@@ -259,5 +323,8 @@ fn ten_thousand_ticks(mpc: bool) {
         // times out into the lift, whose foot "lands" at once; each phase ran.
         assert_eq!(phases_seen, [true, true, false, true], "{t:?}");
     }
-    assert_eq!(n, 0, "{n} allocations in 10 000 hal + controller ticks");
+    assert_eq!(
+        n, 0,
+        "{mode:?}: {n} allocations in 10 000 hal + controller ticks"
+    );
 }

@@ -24,6 +24,32 @@ fn malformed_config_error_names_the_field() {
 }
 
 #[test]
+fn an_unknown_walking_planner_or_a_bad_preview_setting_is_named() {
+    for (set, field) in [
+        (
+            "controller.walking.planner=zmp",
+            "controller.walking.planner",
+        ),
+        (
+            "controller.walking.preview.preview_s=0",
+            "controller.walking.preview.preview_s",
+        ),
+        (
+            "controller.walking.mpc.weight_jerk=0",
+            "controller.walking.mpc.weight_jerk",
+        ),
+    ] {
+        let out = keel_tests::keel()
+            .args(["sim", "--lockstep", "--duration", "1", "--set", set])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{set} was accepted");
+        assert!(err.contains(field), "{set}: {err}");
+    }
+}
+
+#[test]
 fn hal_without_motors_stops_naming_the_silent_joint() {
     let text =
         keel_robot::REFERENCE_ROBOT_TOML.replace("interface = \"vcan", "interface = \"shm:vcan");

@@ -4,6 +4,8 @@
 
 use ipc_types::{Header, JointCommand, VelocityCommand, gait_name};
 use keel_controller::balance::{BalanceController, BalanceParams};
+use keel_controller::mpc::{Mpc, MpcPlan};
+use keel_controller::walk::WalkPlanner;
 use keel_plant::biped::{BipedModel, PlantParams};
 use keel_robot::RobotConfig;
 
@@ -20,13 +22,44 @@ struct Run {
     /// The fastest change of a commanded position between ticks, over joints under position
     /// control in both, rad/s (measured on the commands as sent).
     max_rate: f64,
+    /// With `planner = "mpc"`: the walking MPC, solved in line every 10 ticks (as the MPC
+    /// thread does in lockstep), its newest plan, and what its knots showed.
+    mpc: Option<Mpc>,
+    plan: Option<MpcPlan>,
+    knots: KnotCheck,
+}
+
+/// The walking MPC's plans checked knot by knot against the polygons they were given.
+#[derive(Debug, Default)]
+struct KnotCheck {
+    /// Walking plans solved, valid ones, knots checked.
+    walking_solves: u32,
+    valid: u32,
+    knots: u32,
+    /// Distance of the worst planned ZMP outside its knot's polygon shrunk by the margin, m
+    /// (positive: outside).
+    worst_outside_m: f64,
+    /// Knots with single-support polygons (the plans did cross single support).
+    single_support_knots: u32,
+    /// Ticks that tracked a walking plan.
+    tracked_ticks: u32,
 }
 
 impl Run {
     fn new() -> Self {
+        Self::with_planner(WalkPlanner::CapturePoint)
+    }
+
+    fn with_planner(planner: WalkPlanner) -> Self {
         let robot = RobotConfig::reference();
-        let params = BalanceParams::from_robot(&robot).unwrap();
+        let mut params = BalanceParams::from_robot(&robot).unwrap();
+        params.walking.planner = planner;
         let ctrl = BalanceController::new(&robot, &params).unwrap();
+        let g = &robot.geometry;
+        let mpc = (planner == WalkPlanner::Mpc).then(|| {
+            let walk = params.walking.mpc.apply(&params.mpc);
+            Mpc::new(&walk, g.com_height_m, g.gravity_m_s2, g.mass_kg).unwrap()
+        });
         let plant = BipedModel::new(&robot, &PlantParams::default()).unwrap();
         let n = robot.joints.len();
         Self {
@@ -38,7 +71,49 @@ impl Run {
             min_margin_walking: f64::INFINITY,
             steps: 0,
             max_rate: 0.0,
+            mpc,
+            plan: None,
+            knots: KnotCheck::default(),
         }
+    }
+
+    /// 1 s standing, then 8 s at 0.3 m/s: the mean speed over the last 4 s (plant truth) and
+    /// the steps taken in them.
+    fn walk_8_s(&mut self) -> (f64, u32) {
+        self.run(1.0, None);
+        self.run(4.0, Some((0.3, 0.0, "walk")));
+        let (x0, s0) = (self.plant.truth().com_m[0], self.steps);
+        self.run(4.0, Some((0.3, 0.0, "walk")));
+        ((self.plant.truth().com_m[0] - x0) / 4.0, self.steps - s0)
+    }
+
+    /// Solves the MPC problem of the last tick and checks every knot of a walking plan: the
+    /// planned ZMP inside that knot's polygon less the MPC's margin.
+    fn solve_mpc(&mut self) {
+        let Some(mpc) = self.mpc.as_mut() else {
+            return;
+        };
+        let input = self.ctrl.mpc_input();
+        let plan = mpc.solve(&input);
+        if input.walking {
+            let k = &mut self.knots;
+            k.walking_solves += 1;
+            if plan.valid {
+                k.valid += 1;
+                let margin = self.ctrl.params().mpc.zmp_margin_m;
+                for (i, step) in input.steps[..plan.steps].iter().enumerate() {
+                    let z = plan.zmp[i + 1];
+                    let outside = step.edges[..step.edge_count]
+                        .iter()
+                        .map(|e| e.normal[0] * z[0] + e.normal[1] * z[1] - (e.offset_m - margin))
+                        .fold(f64::NEG_INFINITY, f64::max);
+                    k.worst_outside_m = k.worst_outside_m.max(outside);
+                    k.knots += 1;
+                    k.single_support_knots += u32::from(step.edge_count == 4);
+                }
+            }
+        }
+        self.plan = Some(plan);
     }
 
     fn command(&mut self, vx: f64, vy: f64, gait: &str) {
@@ -75,8 +150,12 @@ impl Run {
             let before = self.out.clone();
             let t = self
                 .ctrl
-                .tick(&q, &qd, &tau, DT, &mut self.out)
+                .tick_with_plan(&q, &qd, &tau, DT, self.plan.as_ref(), &mut self.out)
                 .unwrap_or_else(|e| panic!("tick at {} s: {e}", self.plant.time_s()));
+            self.knots.tracked_ticks += u32::from(t.used_plan && t.walk.walking);
+            if k % 10 == 9 {
+                self.solve_mpc();
+            }
             if t.walk.walking {
                 self.min_margin_walking = self.min_margin_walking.min(t.zmp_margin_m);
             }
@@ -100,22 +179,14 @@ impl Run {
 #[test]
 fn walks_forward_on_command_and_stops_standing() {
     let mut r = Run::new();
-    r.run(1.0, None);
-    r.run(4.0, Some((0.3, 0.0, "walk")));
-    let (x0, s0) = (r.plant.truth().com_m[0], r.steps);
-    r.run(4.0, Some((0.3, 0.0, "walk")));
+    let (steady, steps) = r.walk_8_s();
     let t = r.plant.truth();
-    let steady = (t.com_m[0] - x0) / 4.0;
     // Five steps in the last 4 s (1.25 Hz) at the commanded speed within 5 %.
-    assert_eq!(r.steps - s0, 5);
+    assert_eq!(steps, 5);
     assert!((steady - 0.3).abs() < 0.015, "{steady} m/s");
     eprintln!(
-        "after 8 s at 0.3 m/s: {:?}, steps {}; last 4 s: {} m/s, {} steps; min margin {}",
-        t.com_m,
-        r.steps,
-        (t.com_m[0] - x0) / 4.0,
-        r.steps - s0,
-        r.min_margin_walking
+        "after 8 s at 0.3 m/s: {:?}, steps {}; last 4 s: {steady} m/s, {steps} steps; min margin {}",
+        t.com_m, r.steps, r.min_margin_walking
     );
     r.run(4.0, None);
     let t = r.plant.truth();
@@ -154,4 +225,48 @@ fn gait_changes_while_walking_keep_commanded_joint_rates_within_the_bound() {
         r.min_margin_walking > 0.0,
         "the ZMP left the support polygon"
     );
+}
+
+/// 4 s walk at 0.3 m/s from standing, 4 s more, then a stop, with `planner`: no fall (checked
+/// every tick), the speed of the second 4 s within 10 %, standing at the end. (In this window
+/// the learnt speed correction has not settled with these planners: measured +9.7 % with the
+/// preview, +6.9 % with the MPC, where the capture-point rule is within 5 %
+/// (`walks_forward_on_command_and_stops_standing`); over the 10 m walk through the real
+/// processes all three end within 2 % of the distance, `walking.rs`.)
+fn walks_with(planner: WalkPlanner) -> Run {
+    let mut r = Run::with_planner(planner);
+    let (steady, steps) = r.walk_8_s();
+    let t = r.plant.truth();
+    eprintln!(
+        "{planner:?}: last 4 s {steady} m/s, {steps} steps, y {}, least estimated ZMP margin {} m",
+        t.com_m[1], r.min_margin_walking
+    );
+    assert!((steady - 0.3).abs() < 0.03, "{planner:?}: {steady} m/s");
+    r.run(4.0, None);
+    let t = r.plant.truth();
+    assert!(
+        t.com_vel_m_s[0].hypot(t.com_vel_m_s[1]) < 0.05,
+        "{planner:?}: still moving: {t:?}"
+    );
+    r
+}
+
+#[test]
+fn the_preview_planner_walks_near_the_commanded_speed_and_stops() {
+    walks_with(WalkPlanner::Preview);
+}
+
+#[test]
+fn the_walking_mpc_keeps_every_planned_zmp_inside_its_knots_polygon() {
+    let r = walks_with(WalkPlanner::Mpc);
+    let k = &r.knots;
+    eprintln!("{k:?}");
+    // About 100 walking problems a second for 8 s; all but 1 % solved (measured: 7 of 882
+    // infeasible, the tick then keeps the capture-point law for those 10 ms), single support in
+    // them, and the tick tracked their plans.
+    assert!(k.walking_solves > 700, "{k:?}");
+    assert!(k.valid * 100 >= k.walking_solves * 99, "{k:?}");
+    assert!(k.single_support_knots > k.knots / 4, "{k:?}");
+    assert!(k.tracked_ticks > 7000, "{k:?}");
+    assert!(k.worst_outside_m <= 1e-6, "{k:?}");
 }

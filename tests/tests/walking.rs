@@ -29,10 +29,33 @@ fn stands_at_the_end(r: &SimRun, file: &str) {
 
 #[test]
 fn walks_10_m_straight_at_the_walk_gaits_speed() {
+    walks_10_m(&[]);
+}
+
+#[test]
+fn walks_10_m_straight_with_the_preview_planner() {
+    walks_10_m(&["--set", "controller.walking.planner=preview"]);
+}
+
+#[test]
+fn walks_10_m_straight_with_the_walking_mpc() {
+    let r = walks_10_m(&["--set", "controller.walking.planner=mpc"]);
+    // The MPC thread planned the walk: 100 solves a second, under 1 % of them failed (measured:
+    // 7 of 3 200, infeasible), and the tick tracked the walking plans on all but a few tens of
+    // its 27 000 walking ticks (it falls back to the capture-point law for the first 10 ms of a
+    // walk and after a failed solve; measured: 53).
+    let solves = r.f64("mpc_solves");
+    assert!(solves > 3_000.0, "{}", r.report);
+    assert!(r.f64("mpc_failures") < 0.01 * solves, "{}", r.report);
+    assert!(r.f64("mpc_fallback_ticks") < 270.0, "{}", r.report);
+}
+
+/// The 10 m walk with `extra` options, checked; returns the run.
+fn walks_10_m(extra: &[&str]) -> SimRun {
     // 0.375 m/s from 1 s to 28 s: the acceleration limit delays the start and the stop alike,
     // so the commanded distance is 0.375 · 27 = 10.125 m.
     let file = "walk_10m.toml";
-    let r = sim_scenario(file, 32.0, &[]);
+    let r = sim_scenario(file, 32.0, extra);
     walked_safely(&r, file);
     stands_at_the_end(&r, file);
     let [x, y] = final_com(&r);
@@ -55,6 +78,7 @@ fn walks_10_m_straight_at_the_walk_gaits_speed() {
     // (plant truth against plan), within 3 cm.
     let e = r.f64("max_foot_placement_error_m");
     assert!(e < 0.03, "a step landed {e} m off its plan: {}", r.report);
+    r
 }
 
 #[test]

@@ -7,10 +7,11 @@
 //! capture step the CoP is held as near the capture point as the stance sole allows.
 
 use super::estimate::Estimate;
-use super::phase::{LIFT_RAMP, Support};
+use super::phase::{LIFT_RAMP, Support, Swing};
 use super::statics::load_split;
 use super::{BalanceController, ControllerKind, Model, other, turn};
 use crate::mpc::MpcPlan;
+use crate::walk::WalkPlanner;
 
 /// The CoP the stance feet must produce, and how they share the weight.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,6 +65,17 @@ impl Model {
 }
 
 impl BalanceController {
+    /// The desired ZMP that tracks a planned CoM `[position, velocity, acceleration]`: the
+    /// plan's ZMP under the force estimated now, plus the LQR on the error. allocates: no.
+    fn track(&self, planned: [[f64; 2]; 3], est: &Estimate) -> [f64; 2] {
+        let m = &self.model;
+        let w2 = m.omega_per_s * m.omega_per_s;
+        let fs = est.force_shift_m;
+        let [c, v, a] = planned;
+        let p_ref = [0, 1].map(|i| c[i] - a[i] / w2 + fs[i]);
+        m.balance_zmp(est.com_m, est.com_vel_m_s, c, v, p_ref)
+    }
+
     /// The CoP command for `support` (this tick's phase). allocates: no.
     pub(super) fn cop_command(
         &self,
@@ -77,6 +89,19 @@ impl BalanceController {
         let now = self.time_s;
         let mut used_plan = false;
         let mut plan_fallback = false;
+        // A walking planner's CoM (preview or the walking MPC), tracked by the LQR.
+        let walking_phase = matches!(
+            support,
+            Support::WalkDouble { .. } | Support::Swing(Swing { walk: true, .. })
+        );
+        let planned = if walking_phase {
+            let (planned, fallback) = self.planned_com(plan);
+            plan_fallback = fallback;
+            used_plan = planned.is_some() && m.params.walking.planner == WalkPlanner::Mpc;
+            planned.map(|r| self.track(r, est))
+        } else {
+            None
+        };
         // The soles' reach holds in the feet's own frame: the stance foot's, or both feet's
         // mean heading in double support.
         let yaw = &self.feet_yaw_w;
@@ -94,7 +119,8 @@ impl BalanceController {
                 // The CoP glides from where the single support left it to the landed ankle.
                 let to = feet_w[stance as usize];
                 let s = ((now - started_s) / duration_s).clamp(0.0, 1.0);
-                let p = [0, 1].map(|i| from_m[i] + (to[i] - from_m[i]) * s);
+                let p =
+                    planned.unwrap_or_else(|| [0, 1].map(|i| from_m[i] + (to[i] - from_m[i]) * s));
                 let (split, loads) = m.share_weight(p, feet_w);
                 (to, p, split, m.reach, loads)
             }
@@ -111,7 +137,9 @@ impl BalanceController {
                 let mut p_ref = [rest[0] + fs[0], rest[1] + fs[1]];
                 if m.params.kind == ControllerKind::Mpc && matches!(support, Support::Double) {
                     let sample = plan
-                        .filter(|p| p.valid && now - p.time_s <= m.params.mpc.max_plan_age_s)
+                        .filter(|p| {
+                            p.valid && !p.walking && now - p.time_s <= m.params.mpc.max_plan_age_s
+                        })
                         .and_then(|p| p.sample(now));
                     match sample {
                         Some(pt) => {
@@ -135,7 +163,9 @@ impl BalanceController {
             Support::Swing(s) => {
                 let st = other(s.leg) as usize;
                 let a = feet_w[st];
-                let p = if s.walk {
+                let p = if let Some(p) = planned {
+                    p
+                } else if s.walk {
                     // Walking: the CoP at the stance ankle, plus the capture point's error
                     // from its planned course ξ_ref = a + o·e^{ω(t − t₀)} fed back.
                     let e = (m.omega_per_s * (now - s.started_s).max(0.0)).exp();

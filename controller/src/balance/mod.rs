@@ -43,6 +43,7 @@ mod estimate;
 mod law;
 pub mod params;
 mod phase;
+mod plan;
 mod posture;
 pub mod statics;
 mod step_choice;
@@ -261,6 +262,8 @@ pub struct BalanceController {
     rate_bound: command::RateBound,
     /// The fastest commanded joint rate this tick asked for, before the bound, rad/s.
     command_rate_rad_s: f64,
+    /// The preview planner (with `walking.planner = "preview"`).
+    preview: Option<plan::PreviewPlanner>,
 }
 
 /// What the last tick estimated, for the MPC problem.
@@ -311,6 +314,21 @@ impl BalanceController {
         let robust = SlidingMode::new(&params.robust, lipm.omega_per_s, g.mass_kg)
             .map_err(BalanceError::Robust)?;
         let gaits = crate::walk::GaitTable::new(&params.walking);
+        let preview = match params.walking.planner {
+            crate::walk::WalkPlanner::Preview => {
+                let pp = &params.walking.preview;
+                let cart =
+                    crate::cart_table::CartTable::new(g.com_height_m, g.gravity_m_s2, pp.sample_s)?;
+                let gains = crate::preview::PreviewGains::design(
+                    cart,
+                    pp.weight_zmp_error,
+                    pp.weight_jerk,
+                    pp.samples(),
+                )?;
+                Some(plan::PreviewPlanner::new(gains))
+            }
+            _ => None,
+        };
         Ok(Self {
             model: Model {
                 params: params.clone(),
@@ -352,6 +370,7 @@ impl BalanceController {
             last_p_des: [0.0; 2],
             rate_bound: command::RateBound::default(),
             command_rate_rad_s: 0.0,
+            preview,
         })
     }
 
@@ -405,12 +424,30 @@ impl BalanceController {
             rest,
             rest,
         ));
+        let walk_plan = (m.params.walking.planner == crate::walk::WalkPlanner::Mpc)
+            .then(|| self.support_plan(&self.support, mp.knot_time_s(mp.horizon_steps)))
+            .flatten();
+        input.walking = walk_plan.is_some();
         // The observer's force as the MPC expects it over the horizon, and the ZMP that holds
-        // the CoM at rest against it.
+        // the CoM at rest against it (walking: the centre of the planned support, and the
+        // commanded velocity turned as the walk turns).
         for (k, step) in input.steps[..mp.horizon_steps].iter_mut().enumerate() {
             let f = mp.predicted_force_n(st.force_n, k + 1);
             step.external_force_n = f;
-            step.zmp_ref_m = [0, 1].map(|i| rest[i] + f[i] / (m.mass_kg * w2));
+            let shift = f.map(|f| f / (m.mass_kg * w2));
+            let Some(plan) = &walk_plan else {
+                step.zmp_ref_m = [0, 1].map(|i| rest[i] + shift[i]);
+                continue;
+            };
+            let t = mp.knot_time_s(k + 1);
+            let (edges, count) = halfplanes_of(plan.polygon(m, t).vertices());
+            let zmp = plan.zmp_ref(m, t);
+            let v = self.walk.filter.applied;
+            step.edges = edges;
+            step.edge_count = count;
+            step.zmp_ref_m = [0, 1].map(|i| zmp[i] + shift[i]);
+            step.com_ref_m = zmp;
+            step.velocity_ref_m_s = turn([v[0], v[1]], self.heading_ahead(t));
         }
         input
     }
@@ -515,6 +552,7 @@ impl BalanceController {
 
         let est = self.estimate(q, qd, tau, &kin, com, contact, dt_s)?;
         let support = self.advance_support(&est, &kin, q);
+        self.advance_planner(&support, &est);
         let cop = self.cop_command(support, &est, plan);
         self.last_p_des = cop.p_des_m;
         // (With the contact this tick started with: the share the next ZMP estimate assumes.)

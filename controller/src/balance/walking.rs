@@ -161,7 +161,7 @@ impl BalanceController {
 
     /// The heading the pelvis reference will have `ahead_s` from now, turning at the planned
     /// yaw rate, rad. allocates: no.
-    fn heading_ahead(&self, ahead_s: f64) -> f64 {
+    pub(super) fn heading_ahead(&self, ahead_s: f64) -> f64 {
         self.heading_ref_rad + self.walk.filter.applied[2] * ahead_s
     }
 
@@ -184,7 +184,7 @@ impl BalanceController {
     /// The heading a walking foot lands with when it touches down `t_rem_s` from now: half
     /// way through the turn it will stand for (a double support, the other foot's swing,
     /// a double support), so its hip turns equally either side of straight. allocates: no.
-    fn landing_yaw(&self, t_rem_s: f64) -> f64 {
+    pub(super) fn landing_yaw(&self, t_rem_s: f64) -> f64 {
         let g = self.gait();
         self.heading_ahead(t_rem_s + (g.period_s + g.double_s()) / 2.0)
     }

@@ -358,6 +358,9 @@ pub struct MpcInput {
     /// `steps[k]` applies at knot `k + 1` (time [`MpcParams::knot_time_s`]`(k + 1)` after
     /// `time_s`); the first `horizon_steps` entries are used.
     pub steps: [MpcStep; MAX_HORIZON],
+    /// A walking problem (the steps follow planned footsteps): the controller's MPC thread
+    /// solves it with the walking weights, and the plan says so ([`MpcPlan::walking`]).
+    pub walking: bool,
 }
 
 impl Default for MpcInput {
@@ -369,6 +372,7 @@ impl Default for MpcInput {
             com_acc_m_s2: [0.0; 2],
             external_force_n: [0.0; 2],
             steps: [MpcStep::default(); MAX_HORIZON],
+            walking: false,
         }
     }
 }
@@ -489,6 +493,8 @@ pub struct MpcPlan {
     pub omega_per_s: f64,
     /// External force per unit mass in the ZMP output at each knot, m/s² (linear in between).
     pub external_accel_m_s2: [[f64; 2]; MAX_HORIZON + 1],
+    /// The input was a walking problem ([`MpcInput::walking`]).
+    pub walking: bool,
 }
 
 impl MpcPlan {
@@ -509,6 +515,7 @@ impl MpcPlan {
             cost: 0.0,
             omega_per_s: 0.0,
             external_accel_m_s2: [[0.0; 2]; MAX_HORIZON + 1],
+            walking: false,
         }
     }
 
@@ -1009,6 +1016,12 @@ impl Mpc {
     /// block per solve, and a rebuild when the edge counts over the horizon change) — run it on
     /// its own thread. blocks: no.
     pub fn solve(&mut self, input: &MpcInput) -> MpcPlan {
+        let mut plan = self.solve_input(input);
+        plan.walking = input.walking;
+        plan
+    }
+
+    fn solve_input(&mut self, input: &MpcInput) -> MpcPlan {
         let t0 = std::time::Instant::now();
         if !self.prepare(input) {
             return MpcPlan::invalid(input.time_s, MpcStatus::Other);

@@ -8,7 +8,7 @@
 //! `C = [1, 0, −h/g]`. The servo minimises `Σ Q_e·e(k)² + R·Δu(k)²`, `e = p − p_ref`, over the
 //! incremental system `x̃ = [e; Δx]`, `Ã = [[1, CA], [0, A]]`, `B̃ = [CB; B]` (Katayama's
 //! augmented form). With `P̃` the stabilising solution of its discrete Riccati equation (by
-//! the plain recursion, [`riccati`]) and `S = R + B̃ᵀP̃B̃`:
+//! the plain recursion, `riccati`) and `S = R + B̃ᵀP̃B̃`:
 //!
 //! - `G_i = S⁻¹B̃ᵀP̃Ĩ`, `Ĩ = [1, 0, 0, 0]ᵀ` (integral gain),
 //! - `G_x = S⁻¹B̃ᵀP̃F̃`, `F̃ = [CA; A]` (state gain),

@@ -262,7 +262,7 @@ fn the_walking_mpc_keeps_every_planned_zmp_inside_its_knots_polygon() {
     let k = &r.knots;
     eprintln!("{k:?}");
     // About 100 walking problems a second for 8 s; all but 1 % solved (measured: 7 of 882
-    // infeasible, the tick then keeps the capture-point law for those 10 ms), single support in
+    // failed, the tick then keeps the capture-point law for those 10 ms), single support in
     // them, and the tick tracked their plans.
     assert!(k.walking_solves > 700, "{k:?}");
     assert!(k.valid * 100 >= k.walking_solves * 99, "{k:?}");

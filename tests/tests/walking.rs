@@ -41,7 +41,7 @@ fn walks_10_m_straight_with_the_preview_planner() {
 fn walks_10_m_straight_with_the_walking_mpc() {
     let r = walks_10_m(&["--set", "controller.walking.planner=mpc"]);
     // The MPC thread planned the walk: 100 solves a second, under 1 % of them failed (measured:
-    // 7 of 3 200, infeasible), and the tick tracked the walking plans on all but a few tens of
+    // 7 of 3 200), and the tick tracked the walking plans on all but a few tens of
     // its 27 000 walking ticks (it falls back to the capture-point law for the first 10 ms of a
     // walk and after a failed solve; measured: 53).
     let solves = r.f64("mpc_solves");

@@ -95,8 +95,12 @@ pub struct SimLock {
 }
 
 fn lock(op: libc::c_int) -> SimLock {
+    file_lock("keel-sim-tests.lock", op)
+}
+
+fn file_lock(name: &str, op: libc::c_int) -> SimLock {
     use std::os::fd::AsRawFd;
-    let path = bin_dir().join("keel-sim-tests.lock");
+    let path = bin_dir().join(name);
     let file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)
@@ -119,6 +123,25 @@ pub fn sim_lock() -> SimLock {
 /// a test that holds it exclusively.
 pub fn lockstep_lock() -> SimLock {
     lock(libc::LOCK_SH)
+}
+
+/// Builds the robot computer's package with `scripts/build-deb --no-build`, from the release
+/// binaries the suite runs, and returns its path. One build at a time: the script rewrites
+/// `target/release/deb-assets` and `target/debian`.
+pub fn build_deb() -> PathBuf {
+    let _lock = file_lock("keel-build-deb.lock", libc::LOCK_EX);
+    let root = workspace();
+    let out = Command::new(root.join("scripts/build-deb"))
+        .arg("--no-build")
+        .current_dir(&root)
+        .output()
+        .expect("run scripts/build-deb");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "scripts/build-deb failed:\n{stderr}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let deb = root.join(stdout.trim().lines().last().unwrap_or_default());
+    assert!(deb.is_file(), "scripts/build-deb made no {}", deb.display());
+    deb
 }
 
 /// `keel` as the tests run it: the binaries are built before the tests start (`scripts/test`),

@@ -4,7 +4,6 @@
 //! conffile, man pages, completions and the maintainer scripts that create the keel user.
 //! Slow on a fresh machine (installing cargo-deb takes about two minutes), a few seconds after.
 
-use std::path::Path;
 use std::process::Command;
 
 #[test]
@@ -13,24 +12,8 @@ fn build_deb_packages_binaries_units_config_and_docs() {
         eprintln!("SKIPPED: dpkg-deb is not installed on this machine");
         return;
     }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    // The release binaries are those the suite runs (built first by scripts/test).
-    keel_tests::bin_dir();
-    let out = Command::new(root.join("scripts/build-deb"))
-        .arg("--no-build")
-        .current_dir(root)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "scripts/build-deb failed:\n{stderr}");
-    let deb = root.join(
-        String::from_utf8_lossy(&out.stdout)
-            .trim()
-            .lines()
-            .last()
-            .unwrap(),
-    );
-    assert!(deb.exists(), "{}", deb.display());
+    // From the release binaries the suite runs (built first by scripts/test).
+    let deb = keel_tests::build_deb();
 
     let contents = Command::new("dpkg-deb")
         .arg("-c")
@@ -109,6 +92,7 @@ fn build_deb_packages_binaries_units_config_and_docs() {
         "units must not start on install"
     );
     // The conffile is the shipped robot example, which requires real time.
-    let shipped = std::fs::read_to_string(root.join("config/robot-example.toml")).unwrap();
+    let shipped =
+        std::fs::read_to_string(keel_tests::workspace().join("config/robot-example.toml")).unwrap();
     assert!(shipped.contains("required = true"));
 }

@@ -137,6 +137,22 @@ pub fn mode_name(m: u32) -> &'static str {
     }
 }
 
+/// The names of the hal flags set in `flags` ([`ipc_types::hal_flags`]).
+pub fn hal_flag_names(flags: u32) -> Vec<&'static str> {
+    use ipc_types::hal_flags as f;
+    [
+        (f::DAMPING, "damping"),
+        (f::LIMITED, "limited"),
+        (f::SHUTDOWN, "shutdown"),
+        (f::JOINT_LOST, "joint_lost"),
+        (f::HOLDING, "holding"),
+    ]
+    .into_iter()
+    .filter(|(bit, _)| flags & bit != 0)
+    .map(|(_, name)| name)
+    .collect()
+}
+
 /// The name of a support phase.
 pub fn phase_name(p: u32) -> &'static str {
     match ipc_types::Phase::from_u32(p) {

@@ -242,6 +242,7 @@ fn view(
     let counters = hal.map(|h| h.counters).unwrap_or_default();
     json!({
         "instance": instance,
+        "monotonic_s": ipc_types::monotonic_ns() as f64 / 1e9,
         "window_s": elapsed,
         "controller": {
             "rate_hz": w.ticks as f64 / elapsed,
@@ -251,6 +252,7 @@ fn view(
         },
         "hal": {
             "rate_hz": w.cycles as f64 / elapsed,
+            "flags": crate::channels::hal_flag_names(state.hal_flags),
             "wakeup": pct(&w.hal_wake), "reply_wait": pct(&w.reply),
             "watchdog_trips": counters.watchdog_trips, "stale_replies": counters.stale_replies,
             "joint_loss_trips": counters.joint_loss_trips, "frames_tx": counters.frames_tx,

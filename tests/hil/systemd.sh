@@ -1,0 +1,190 @@
+# The units under a real systemd, executed inside `scripts/vcan-vm --systemd --deb keel_*.deb`
+# (Debian root, systemd PID 1, the package installed with dpkg -i). Drives systemctl and writes
+# what it saw under $KEEL_OUT for tests/tests/systemd_vm.rs to judge; it judges nothing itself
+# and goes on after a step that went wrong, so that the test names what failed:
+#   facts.txt      one line per observation: `NAME VALUE...` (times: seconds of CLOCK_MONOTONIC)
+#   stat-NAME.jsonl  `keel stat --json` (every 0.1 s) across each kill
+#   journal.txt    journalctl -o short-monotonic of the keel units (systemd's lines included)
+#   status-NAME.txt  systemctl status after each step
+# The robot is simulated (keel-plant) on the shared-memory bus: the package's robot.toml with
+# its buses moved to shm: and its loops at 200 Hz (an emulated CPU, TCG, keeps no 1 kHz loop:
+# at 1 kHz the hal ran at 200-900 Hz, the watchdog tripped hundreds of times and the robot fell
+# before anything was killed), real-time settings still required.
+set -u
+out=${KEEL_OUT:?}
+fact() { echo "$*" >>"$out/facts.txt"; }
+mono() { cut -d' ' -f1 /proc/uptime; }
+prop() { systemctl show -p "$2" --value "$1"; }
+# A unit's timestamps (CLOCK_MONOTONIC µs) as seconds.
+mono_prop() { awk -v u="$(prop "$1" "$2")" 'BEGIN { printf "%.3f", u / 1e6 }'; }
+status() { systemctl status --no-pager -n 0 keel-plant keel-hal keel-controller >"$out/status-$1.txt" 2>&1; }
+# Waits (at most $3 s) until unit $1's MainPID differs from $2 and the unit is active.
+wait_new_active() {
+    n=0
+    while [ "$n" -lt $(($3 * 10)) ]; do
+        pid=$(prop "$1" MainPID)
+        if [ "$pid" != 0 ] && [ "$pid" != "$2" ] && [ "$(systemctl is-active "$1")" = active ]; then
+            return 0
+        fi
+        sleep 0.1
+        n=$((n + 1))
+    done
+    return 1
+}
+# keel stat as the service user, started again whenever it ends (it does when the instance
+# stops publishing for 2 s, as while a hal restarts); returns once samples arrive.
+stat_start() { # NAME
+    : >"$out/stat-$1.jsonl"
+    (
+        child=
+        trap 'kill "$child" 2>/dev/null; exit 0' TERM
+        while :; do
+            setpriv --reuid=keel --regid=keel --init-groups keel stat --json --interval 0.1 \
+                --config /etc/keel/robot.toml >>"$out/stat-$1.jsonl" 2>>"$out/stat-$1.err" &
+            child=$!
+            wait "$child"
+            sleep 0.2
+        done
+    ) &
+    stat_pid=$!
+    n=0
+    while [ "$(wc -l <"$out/stat-$1.jsonl")" -lt 5 ] && [ "$n" -lt 600 ]; do
+        sleep 0.1
+        n=$((n + 1))
+    done
+}
+stat_stop() {
+    kill "$stat_pid" 2>/dev/null
+    wait "$stat_pid" 2>/dev/null
+}
+# A fresh robot, standing: every unit stopped, the plant started anew, then the controller
+# (which pulls in the hal).
+fresh_stack() {
+    systemctl stop keel-controller keel-hal keel-plant
+    systemctl reset-failed keel-controller keel-hal keel-plant 2>/dev/null
+    systemctl start keel-plant
+    # (The controller waits for a hal without a start timeout: bound it here.)
+    timeout 60 systemctl start keel-controller || fact "$1_start_failed 1"
+    # (Balancing from the first states takes a moment.)
+    sleep 3
+}
+# The window of a kill's observation, [kill, now]: its journal lines are counted.
+window() { fact "window_$1 $2 $(mono)"; }
+
+cfg=/etc/keel/robot.toml
+sed -i 's/^interface = "\(can[0-9]*\)"/interface = "shm:\1"/; s/^rate_hz = .*/rate_hz = 200.0/' "$cfg"
+fact config_buses "$(grep -c '^interface = "shm:' "$cfg")"
+fact config_rates "$(grep '^rate_hz' "$cfg" | tr '\n' ' ')"
+fact systemd_version "$(systemctl --version | head -1)"
+fact system_state "$(systemctl is-system-running)"
+fact keel_user "$(getent passwd keel)"
+
+# --- READY gates `active`.
+# A hal without motors (no plant): it never says READY, so never becomes active.
+timeout 60 systemctl start keel-hal
+fact hal_without_motors_start_rc $?
+fact hal_without_motors_active_enter "$(prop keel-hal ActiveEnterTimestampMonotonic)"
+fact hal_without_motors_result "$(prop keel-hal Result)"
+systemctl stop keel-hal
+systemctl reset-failed keel-hal
+# A controller without a hal (the hal masked for the moment): it stays `activating`.
+systemctl mask --runtime keel-hal >/dev/null 2>&1
+systemctl start keel-plant
+systemctl start --no-block keel-controller
+sleep 3
+fact controller_without_hal_state "$(systemctl is-active keel-controller)" "$(prop keel-controller SubState)"
+fact controller_without_hal_status "$(prop keel-controller StatusText)"
+systemctl unmask --runtime keel-hal >/dev/null 2>&1
+t_hal=$(mono)
+timeout 60 systemctl start keel-hal
+fact hal_start_rc $?
+fact hal_start_took_s "$(awk -v a="$t_hal" -v b="$(mono)" 'BEGIN { printf "%.3f", b - a }')"
+n=0
+while [ "$(systemctl is-active keel-controller)" != active ] && [ "$n" -lt 100 ]; do
+    sleep 0.1
+    n=$((n + 1))
+done
+fact controller_state "$(systemctl is-active keel-controller)"
+fact hal_exec_start "$(mono_prop keel-hal ExecMainStartTimestampMonotonic)"
+fact hal_active_enter "$(mono_prop keel-hal ActiveEnterTimestampMonotonic)"
+fact controller_exec_start "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)"
+fact controller_active_enter "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)"
+fact hal_status "$(prop keel-hal StatusText)"
+fact controller_status "$(prop keel-controller StatusText)"
+status ready
+sleep 3
+
+# --- Privileges and scheduling of the running daemons.
+for u in keel-hal keel-controller keel-plant; do
+    pid=$(prop "$u" MainPID)
+    s=/proc/$pid/status
+    fact "${u}_uid" "$(awk '/^Uid:/ { print $2, $3 }' "$s")"
+    fact "${u}_caps" "$(awk '/^Cap(Eff|Prm|Amb|Bnd):/ { printf "%s%s ", $1, $2 }' "$s")"
+    fact "${u}_vmlck" "$(awk '/^VmLck:/ { print $2 }' "$s")"
+    # Each thread's policy and real-time priority (/proc/PID/task/TID/stat fields 41 and 40).
+    for t in /proc/"$pid"/task/*; do
+        fact "${u}_thread" "$(cat "$t/comm" | tr ' ' _)" "$(sed 's/.*) //' "$t/stat" | awk '{ print $39, $38 }')" "$(chrt -p "${t##*/}" | tr '\n' ' ')"
+    done
+done
+
+# --- kill -9 of the controller, with damping (the default).
+fresh_stack c9
+stat_start c9
+pid=$(prop keel-controller MainPID)
+t=$(mono)
+kill -9 "$pid"
+wait_new_active keel-controller "$pid" 30
+fact c9 "$t" "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)" "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)" "$(prop keel-controller NRestarts)"
+sleep 4
+stat_stop
+window c9 "$t"
+status c9
+
+# --- kill -STOP of the controller: the watchdog (WatchdogSec) fires and systemd restarts it.
+fresh_stack cstop
+stat_start cstop
+pid=$(prop keel-controller MainPID)
+t=$(mono)
+kill -STOP "$pid"
+wait_new_active keel-controller "$pid" 30
+fact cstop "$t" "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)" "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)" "$(prop keel-controller NRestarts)"
+sleep 4
+stat_stop
+window cstop "$t"
+status cstop
+
+# --- kill -9 of the hal: the controller reports it lost, the new hal brings it back.
+fresh_stack h9
+stat_start h9
+pid=$(prop keel-hal MainPID)
+cpid=$(prop keel-controller MainPID)
+t=$(mono)
+kill -9 "$pid"
+wait_new_active keel-hal "$pid" 30
+fact h9 "$t" "$(mono_prop keel-hal ExecMainStartTimestampMonotonic)" "$(mono_prop keel-hal ActiveEnterTimestampMonotonic)" "$(prop keel-hal NRestarts)"
+sleep 4
+fact h9_controller_pid_kept "$([ "$(prop keel-controller MainPID)" = "$cpid" ] && echo 1 || echo 0)"
+stat_stop
+window h9 "$t"
+status h9
+
+# --- kill -9 of the controller with [hal] on_controller_loss = "hold", held for up to 30 s (the
+# most it allows: a restart under TCG takes seconds).
+sed -i 's/^on_controller_loss = .*/on_controller_loss = "hold"\nhold_s = 30.0/' "$cfg"
+fact hold_config "$(grep -A1 '^on_controller_loss' "$cfg" | tr '\n' ' ')"
+fresh_stack ch
+stat_start ch
+pid=$(prop keel-controller MainPID)
+t=$(mono)
+kill -9 "$pid"
+wait_new_active keel-controller "$pid" 30
+fact ch "$t" "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)" "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)" "$(prop keel-controller NRestarts)"
+sleep 4
+stat_stop
+window ch "$t"
+status ch
+
+systemctl stop keel-controller keel-hal keel-plant
+fact end "$(mono)"
+journalctl -o short-monotonic --no-pager -u keel-plant -u keel-hal -u keel-controller >"$out/journal.txt" 2>&1
+exit 0

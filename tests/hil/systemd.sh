@@ -127,62 +127,38 @@ for u in keel-hal keel-controller keel-plant; do
     done
 done
 
-# --- kill -9 of the controller, with damping (the default).
-fresh_stack c9
-stat_start c9
-pid=$(prop keel-controller MainPID)
-t=$(mono)
-kill -9 "$pid"
-wait_new_active keel-controller "$pid" 30
-fact c9 "$t" "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)" "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)" "$(prop keel-controller NRestarts)"
-sleep 4
-stat_stop
-window c9 "$t"
-status c9
+# Kills the main process of UNIT with SIGNAL on a fresh robot, waits for systemd to have a new
+# one active, and records: NAME [kill, new process started, active, NRestarts],
+# NAME_peer_pid_kept (whether the other daemon kept running), its stat samples, its window.
+replace() { # NAME UNIT SIGNAL
+    fresh_stack "$1"
+    peer=keel-hal
+    [ "$2" = keel-hal ] && peer=keel-controller
+    peer_pid=$(prop "$peer" MainPID)
+    stat_start "$1"
+    pid=$(prop "$2" MainPID)
+    t=$(mono)
+    kill "-$3" "$pid"
+    wait_new_active "$2" "$pid" 30
+    fact "$1" "$t" "$(mono_prop "$2" ExecMainStartTimestampMonotonic)" "$(mono_prop "$2" ActiveEnterTimestampMonotonic)" "$(prop "$2" NRestarts)"
+    sleep 4
+    fact "$1_peer_pid_kept" "$([ "$(prop "$peer" MainPID)" = "$peer_pid" ] && echo 1 || echo 0)"
+    stat_stop
+    window "$1" "$t"
+    status "$1"
+}
 
-# --- kill -STOP of the controller: the watchdog (WatchdogSec) fires and systemd restarts it.
-fresh_stack cstop
-stat_start cstop
-pid=$(prop keel-controller MainPID)
-t=$(mono)
-kill -STOP "$pid"
-wait_new_active keel-controller "$pid" 30
-fact cstop "$t" "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)" "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)" "$(prop keel-controller NRestarts)"
-sleep 4
-stat_stop
-window cstop "$t"
-status cstop
-
-# --- kill -9 of the hal: the controller reports it lost, the new hal brings it back.
-fresh_stack h9
-stat_start h9
-pid=$(prop keel-hal MainPID)
-cpid=$(prop keel-controller MainPID)
-t=$(mono)
-kill -9 "$pid"
-wait_new_active keel-hal "$pid" 30
-fact h9 "$t" "$(mono_prop keel-hal ExecMainStartTimestampMonotonic)" "$(mono_prop keel-hal ActiveEnterTimestampMonotonic)" "$(prop keel-hal NRestarts)"
-sleep 4
-fact h9_controller_pid_kept "$([ "$(prop keel-controller MainPID)" = "$cpid" ] && echo 1 || echo 0)"
-stat_stop
-window h9 "$t"
-status h9
-
-# --- kill -9 of the controller with [hal] on_controller_loss = "hold", held for up to 30 s (the
+# kill -9 of the controller, with damping (the default).
+replace c9 keel-controller KILL
+# kill -STOP of the controller: the watchdog (WatchdogSec) fires and systemd restarts it.
+replace cstop keel-controller STOP
+# kill -9 of the hal: the controller reports it lost, the new hal brings it back.
+replace h9 keel-hal KILL
+# kill -9 of the controller with [hal] on_controller_loss = "hold", held for up to 30 s (the
 # most it allows: a restart under TCG takes seconds).
 sed -i 's/^on_controller_loss = .*/on_controller_loss = "hold"\nhold_s = 30.0/' "$cfg"
 fact hold_config "$(grep -A1 '^on_controller_loss' "$cfg" | tr '\n' ' ')"
-fresh_stack ch
-stat_start ch
-pid=$(prop keel-controller MainPID)
-t=$(mono)
-kill -9 "$pid"
-wait_new_active keel-controller "$pid" 30
-fact ch "$t" "$(mono_prop keel-controller ExecMainStartTimestampMonotonic)" "$(mono_prop keel-controller ActiveEnterTimestampMonotonic)" "$(prop keel-controller NRestarts)"
-sleep 4
-stat_stop
-window ch "$t"
-status ch
+replace ch keel-controller KILL
 
 systemctl stop keel-controller keel-hal keel-plant
 fact end "$(mono)"

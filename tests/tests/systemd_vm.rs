@@ -13,7 +13,7 @@
 //! - `kill -STOP` of the controller: systemd's watchdog fires once, it is restarted, the hal
 //!   damped meanwhile;
 //! - `kill -9` of the hal: systemd restarts it, the controller (not restarted) reports the hal
-//!   lost, and a hal answers again;
+//!   lost, and a hal answers again (and a controller's restart leaves the hal running);
 //! - `kill -9` of the controller with `on_controller_loss = "hold"`: the hal held meanwhile;
 //! - the journal holds the lines of each of those events, one per occurrence (no trip twice);
 //! - when the robot stood at a kill: the restarted controller balances it again, and with hold
@@ -168,6 +168,11 @@ fn vm_run() -> Result<&'static Path, &'static str> {
     run.as_ref().map(PathBuf::as_path).map_err(|e| *e)
 }
 
+/// The VM run's output directory, or None (having said why) when it was skipped.
+fn vm_outputs() -> Option<&'static Path> {
+    vm_run().map_err(|why| eprintln!("SKIPPED: {why}")).ok()
+}
+
 /// The last sample before `t_s`: whether the robot stood then.
 fn stood_at(s: &[Value], t_s: f64) -> bool {
     s.iter()
@@ -178,13 +183,7 @@ fn stood_at(s: &[Value], t_s: f64) -> bool {
 
 #[test]
 fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
-    let out = match vm_run() {
-        Ok(out) => out,
-        Err(why) => {
-            eprintln!("SKIPPED: {why}");
-            return;
-        }
-    };
+    let Some(out) = vm_outputs() else { return };
     let facts = Facts::read(&out.join("facts.txt"));
     let lines = journal(&out.join("journal.txt"));
     let o = out.display();
@@ -265,6 +264,11 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
     // Each kill: [kill time, new process started, new process active, NRestarts].
     let restarted = |name: &str| {
         let v = facts.times(name);
+        let kept = facts.get(&format!("{name}_peer_pid_kept"));
+        assert_eq!(
+            kept, "1",
+            "{name}: the other daemon was restarted too ({o})"
+        );
         assert!(
             v.len() == 4 && v[2] > v[0],
             "{name} was not restarted: {v:?} ({o})"
@@ -374,11 +378,6 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
 
     // kill -9 of the hal.
     let h9 = restarted("h9");
-    assert_eq!(
-        facts.get("h9_controller_pid_kept"),
-        "1",
-        "the controller was restarted too"
-    );
     logged(
         "h9",
         "keel-hal.service: Main process exited, code=killed, status=9/KILL",
@@ -462,13 +461,7 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
 #[ignore = "known defect: a controller restarted on a fallen robot whose joints look plausible \
             balances it (seen in the VM run; docs/deploy.md)"]
 fn a_restarted_controller_does_not_balance_a_fallen_robot() {
-    let out = match vm_run() {
-        Ok(out) => out,
-        Err(why) => {
-            eprintln!("SKIPPED: {why}");
-            return;
-        }
-    };
+    let Some(out) = vm_outputs() else { return };
     let facts = Facts::read(&out.join("facts.txt"));
     let mut judged = 0;
     for name in ["c9", "cstop"] {

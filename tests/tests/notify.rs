@@ -2,7 +2,8 @@
 //! the test binds the unix datagram socket that `NOTIFY_SOCKET` names and reads what arrives.
 //! `READY=1` must come only once the daemon is really ready (the hal: every motor answered; the
 //! controller: its first joint state), `WATCHDOG=1` only while the loop makes progress (not
-//! while the process is stopped, not while a lockstep loop waits), `STOPPING=1` on SIGTERM.
+//! while the process is stopped, not while a lockstep loop waits), `STOPPING=1` on SIGTERM,
+//! with `WATCHDOG_USEC=` moving the watchdog out of the teardown's way.
 
 use ipc_types::services as svc;
 use ipc_types::{JointStateSample, JointStatus};
@@ -198,7 +199,13 @@ fn hal_is_ready_once_every_motor_answered_and_pings_only_while_its_loop_runs() {
     let down = m
         .wait_for("STOPPING=1", Duration::from_secs(5))
         .unwrap_or_else(|| panic!("no STOPPING=1:\n{}", m.log("keel-hal")));
-    assert!(!down.is_empty());
+    // With it, the watchdog moves out of the way of the teardown (systemd keeps it armed
+    // while a unit stops).
+    let last = &down.last().unwrap().1;
+    assert!(
+        last.lines().any(|l| l == "WATCHDOG_USEC=60000000"),
+        "STOPPING=1 without WATCHDOG_USEC: {last:?}"
+    );
     assert!(m.children[hal].wait().unwrap().success());
 }
 

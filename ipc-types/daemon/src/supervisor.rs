@@ -126,6 +126,10 @@ impl Default for SupervisorConfig {
     }
 }
 
+/// The watchdog period announced with `STOPPING=1` (`WATCHDOG_USEC=`): longer than any unit's
+/// stop timeout, so that the way down is bounded by `TimeoutStopSec=`, not by the watchdog.
+pub const STOPPING_WATCHDOG_USEC: u32 = 60_000_000;
+
 /// The running supervisor thread; [`Supervisor::stop`] (or drop) sends `STOPPING=1` and ends it.
 pub struct Supervisor {
     stop: Arc<AtomicBool>,
@@ -229,7 +233,20 @@ impl Supervisor {
                     std::thread::sleep(cfg.poll);
                 }
                 watch.poll();
-                notify(&[sd_notify::NotifyState::Stopping]);
+                // systemd keeps the watchdog armed while a unit stops, and the loop makes no
+                // more progress: a teardown longer than WatchdogSec= (dropping locked memory and
+                // shared-memory services; over a second on an emulated CPU) ended a clean
+                // `systemctl stop` in SIGABRT, "Failed with result 'watchdog'". So the last
+                // word also moves the watchdog out of the way; TimeoutStopSec= still bounds
+                // the stop.
+                if watchdog.is_some() {
+                    notify(&[
+                        sd_notify::NotifyState::Stopping,
+                        sd_notify::NotifyState::WatchdogUsec(STOPPING_WATCHDOG_USEC),
+                    ]);
+                } else {
+                    notify(&[sd_notify::NotifyState::Stopping]);
+                }
             })?;
         Ok(Self {
             stop,

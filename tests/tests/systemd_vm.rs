@@ -15,7 +15,8 @@
 //! - `kill -9` of the hal: systemd restarts it, the controller (not restarted) reports the hal
 //!   lost, and a hal answers again (and a controller's restart leaves the hal running);
 //! - `kill -9` of the controller with `on_controller_loss = "hold"`: the hal held meanwhile;
-//! - the journal holds the lines of each of those events, one per occurrence (no trip twice);
+//! - the journal holds the lines of each of those events, one per occurrence (no trip twice),
+//!   and systemd's watchdog fired for the stopped controller only (not on a clean stop);
 //! - when the robot stood at a kill: the restarted controller balances it again, and with hold
 //!   it never fell. Under TCG on a loaded machine the loops overrun and the robot falls before
 //!   any kill; then these are not judged, and the test says so.
@@ -418,6 +419,15 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
         let end = s.last().cloned().unwrap_or_default();
         assert_eq!(mode(&end), "balancing", "ch: not balancing again: {end}");
     }
+
+    // systemd's watchdog fired for the stopped controller only: never on a clean stop (each
+    // fresh robot stops the units first), nor on a loop that runs.
+    let dogs: Vec<&str> = lines
+        .iter()
+        .filter(|l| l.text.contains("Watchdog timeout"))
+        .map(|l| l.text.as_str())
+        .collect();
+    assert_eq!(dogs.len(), 1, "systemd watchdog timeouts: {dogs:?} ({o})");
 
     // One journal line per occurrence: no watchdog trip of a hal is logged twice.
     let mut trips: Vec<(String, u64)> = lines

@@ -72,7 +72,10 @@ fresh_stack() {
 window() { fact "window_$1 $2 $(mono)"; }
 
 cfg=/etc/keel/robot.toml
+# (And the plant's drivers get 500 ms to answer "enter motor mode", not 50: under TCG a loaded
+# plant once took longer, and the hal refused to start.)
 sed -i 's/^interface = "\(can[0-9]*\)"/interface = "shm:\1"/; s/^rate_hz = .*/rate_hz = 200.0/' "$cfg"
+sed -i 's/^\[hal\]$/[hal]\nstartup_reply_timeout_ms = 500.0/' "$cfg"
 fact config_buses "$(grep -c '^interface = "shm:' "$cfg")"
 fact config_rates "$(grep '^rate_hz' "$cfg" | tr '\n' ' ')"
 fact systemd_version "$(systemctl --version | head -1)"

@@ -35,8 +35,24 @@ pub struct HalConfig {
     /// reaches it: no healthy run, however slow the host, may depend on it, and each time it
     /// is reached is counted (`lockstep_stalls`, `lockstep_lost_frames`).
     pub lockstep_timeout_ms: f64,
+    /// What the joints' torque limits (the smaller of `torque_cap_nm` and the motor range)
+    /// bound: `feed_forward` (default), the τ term alone; or `whole_law`, the torque the whole
+    /// MIT law `kp·(p − q) + kd·(v − q̇) + τ` produces at the measured state (docs/safety.md:
+    /// why it is not yet the default).
+    pub torque_cap: TorqueCap,
     /// Real-time settings of the cycle thread.
     pub realtime: RealtimeConfig,
+}
+
+/// `[hal] torque_cap`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TorqueCap {
+    /// The limit bounds the feed-forward torque.
+    #[default]
+    FeedForward,
+    /// The limit bounds the whole law's torque at the measured state.
+    WholeLaw,
 }
 
 impl Default for HalConfig {
@@ -52,6 +68,7 @@ impl Default for HalConfig {
             startup_reply_timeout_ms: 50.0,
             startup_attempts: 5,
             lockstep_timeout_ms: 10_000.0,
+            torque_cap: TorqueCap::FeedForward,
             realtime: RealtimeConfig {
                 fifo_priority: 80,
                 lock_memory: true,

@@ -192,7 +192,7 @@ impl HalWatch {
             let k = c.implausible_replies - p.implausible_replies;
             self.log(Kind::Implausible, || {
                 format!(
-                    "{k} implausible repl(ies) dropped (total {}), not fed to the controller: {who}",
+                    "{k} implausible repl(ies) (total {}: a position outside the limits or a jump no motor makes): {who}",
                     c.implausible_replies
                 )
             });

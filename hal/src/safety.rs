@@ -22,6 +22,9 @@ pub struct JointLimits {
     pub kp_max: f64,
     /// Largest kd, N·m·s/rad.
     pub kd_max: f64,
+    /// Whether the torque limit holds for the whole MIT law at the measured state (`[hal]
+    /// torque_cap = "whole_law"`), or for the feed-forward term alone (`"feed_forward"`).
+    pub whole_law: bool,
 }
 
 impl JointLimits {
@@ -34,14 +37,10 @@ impl JointLimits {
             torque_max_nm: joint.torque_limit_nm(),
             kp_max: joint.motor.kp_max_nm_per_rad,
             kd_max: joint.motor.kd_max_nm_s_per_rad,
+            whole_law: true,
         }
     }
 }
-
-/// How far a joint may be measured beyond a limit and still be commanded (with torque back
-/// inside only), rad; further out it is damped. Joints rest on their limits (a straight knee at
-/// 0 rad): a reading a hair beyond must not make a stance leg limp.
-pub const BEYOND_LIMITS_DAMP_RAD: f64 = 0.05;
 
 /// Outcome of [`limit_command`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,9 +50,8 @@ pub enum Limited {
     /// At least one field was clamped, or the set points were pulled in so that the predicted
     /// torque stays within the cap.
     Clamped(JointCommand),
-    /// The joint is measured beyond its position limits: damping instead of the command, or,
-    /// within [`BEYOND_LIMITS_DAMP_RAD`] of the limit, the command when its torque points back
-    /// inside.
+    /// The joint is measured beyond its position limits: the command when its torque points
+    /// back inside, else damping.
     BeyondLimits(JointCommand),
     /// A field was NaN or infinite.
     NonFinite,
@@ -85,8 +83,9 @@ pub fn predicted_torque_nm(cmd: &JointCommand, q_rad: f64, qd_rad_s: f64) -> f64
 /// measured state, the position and velocity set points are pulled towards the measured ones and
 /// the feed-forward scaled, all by the one factor that puts the predicted torque on the limit
 /// (stiffness and damping stay as commanded, so the joint still resists motion). A joint
-/// measured beyond its position limits gets [`damping`] with kd = `damping_kd`, unless it is
-/// within [`BEYOND_LIMITS_DAMP_RAD`] of the limit and the command's torque points back inside. The limit holds
+/// measured beyond its position limits keeps a command whose torque points back inside and gets
+/// [`damping`] (kd = `damping_kd`) for one that would push it further out: never more stiffness
+/// outwards. The limit holds
 /// at the measured state; between two cycles (1 ms) the joint moves little. allocates: no,
 /// blocks: no.
 pub fn limit_command(
@@ -99,18 +98,15 @@ pub fn limit_command(
         return Limited::NonFinite;
     }
     let q = measured.position_rad;
-    // How far beyond its limits the joint is, signed by the way out (+1 above, −1 below).
-    let (outside_rad, way_out) = if q > lim.position_max_rad {
-        (q - lim.position_max_rad, 1.0)
+    // The way out of the limits the joint is (+1 above, −1 below, 0 within).
+    let way_out = if q > lim.position_max_rad {
+        1.0
     } else if q < lim.position_min_rad {
-        (lim.position_min_rad - q, -1.0)
+        -1.0
     } else {
-        (0.0, 0.0)
+        0.0
     };
     let damp = || Limited::BeyondLimits(damping(damping_kd.min(lim.kd_max), q));
-    if outside_rad > BEYOND_LIMITS_DAMP_RAD {
-        return damp();
-    }
     let mut out = JointCommand {
         position_rad: cmd
             .position_rad
@@ -131,15 +127,17 @@ pub fn limit_command(
         0.0
     };
     let tau = predicted_torque_nm(&out, q, qd);
-    if tau.abs() > lim.torque_max_nm {
+    if lim.whole_law && tau.abs() > lim.torque_max_nm {
         let s = lim.torque_max_nm / tau.abs();
         out.position_rad = q + s * (out.position_rad - q);
         out.velocity_rad_s = qd + s * (out.velocity_rad_s - qd);
         out.torque_ff_nm *= s;
     }
-    if outside_rad > 0.0 {
-        // Just past a limit (a straight knee a hair beyond 0): a torque back inside passes,
-        // one further out is replaced by damping.
+    if way_out != 0.0 {
+        // A torque back inside passes, one further out is replaced by damping. (Damping every
+        // joint beyond a limit would make a straight stance knee a hair past 0 rad limp, and
+        // the simulated plant's stance legs follow the CoM by inverse kinematics far past
+        // their limits in a hard recovery the controller still wins.)
         if predicted_torque_nm(&out, q, qd) * way_out > 0.0 {
             return damp();
         }
@@ -176,6 +174,7 @@ mod tests {
             torque_max_nm: 60.0,
             kp_max: 500.0,
             kd_max: 5.0,
+            whole_law: true,
         }
     }
 
@@ -294,24 +293,22 @@ mod tests {
 
     #[test]
     fn a_joint_measured_beyond_its_limits_gets_damping_not_stiffness() {
-        let mut c = cmd(0.7, 10.0);
-        c.kp_nm_per_rad = 300.0;
-        for q in [0.86, -0.6] {
+        // Beyond either limit, near or far: a torque further out is replaced by damping...
+        for (q, p, tau) in [(0.81, 0.8, 20.0), (1.4, 0.8, 700.0), (-0.6, -0.5, -20.0)] {
+            let mut c = cmd(p, tau);
+            c.kp_nm_per_rad = 10.0;
             let Limited::BeyondLimits(o) = limit_command(&c, &lim(), &at(q), KD) else {
                 panic!("{q}")
             };
-            assert_eq!(o, damping(KD, q));
+            assert_eq!(o, damping(KD, q), "{q}");
         }
-        // A hair beyond a limit: a torque back inside passes, one further out does not.
+        // ...a torque back inside passes.
         let inward = cmd(0.7, 0.0);
-        let Limited::BeyondLimits(o) = limit_command(&inward, &lim(), &at(0.81), KD) else {
-            panic!()
-        };
-        assert_eq!(o, inward);
-        let outward = cmd(0.8, 20.0);
-        assert_eq!(
-            limit_command(&outward, &lim(), &at(0.81), KD),
-            Limited::BeyondLimits(damping(KD, 0.81))
-        );
+        for q in [0.81, 1.4] {
+            let Limited::BeyondLimits(o) = limit_command(&inward, &lim(), &at(q), KD) else {
+                panic!()
+            };
+            assert_eq!(o, inward);
+        }
     }
 }

@@ -1,21 +1,20 @@
 //! Supervision of the motor drivers: is a reply believable, and does the driver still do what
 //! it is told?
 //!
-//! **Plausibility.** A reply is dropped (counted, flagged, and the joint's values stay the last
-//! good ones, so the controller never sees it as truth) when its position lies more than
-//! [`WINDOW_MARGIN_RAD`] outside the joint's limits, when its torque exceeds the motor's range,
-//! or when the position moved further from the last accepted reply than the motor's top speed
-//! allows in the time between them (plus [`JUMP_MARGIN_RAD`] for encoder noise and timing).
-//! After a dropped reply the time allowance restarts from that reply, so a driver whose reading
-//! jumped (a stray "set zero", an encoder fault) and then reads steadily from its new zero is
-//! never believed: its joint goes stale, and after the watchdog's count of cycles it is lost and
-//! every joint is damped. A joint that was silent (a bus unplugged) has moved meanwhile: its
-//! allowance grows with the silence, so it is believed again when it answers.
+//! **Plausibility.** [`Supervisor::check`] judges a reply: implausible when its position lies
+//! more than [`WINDOW_MARGIN_RAD`] outside the joint's limits, when its torque exceeds the
+//! motor's range, or when the position moved further from the reference (the last reply
+//! believed) than the motor's top speed allows in the time between them, plus
+//! [`JUMP_MARGIN_RAD`] for encoder noise and timing. The hal refuses a torque no motor makes;
+//! an implausible position it counts, flags and logs but still passes on (the simulated plant
+//! moves joints that way, docs/safety.md says why), and [`Supervisor::believe`] makes it the
+//! new reference so that one jump is counted once.
 //!
 //! **Obedience.** A driver in motor mode produces the torque of its MIT law; one that left
 //! motor mode (a stray "exit motor mode" frame, a reset) replies with near-zero torque whatever
 //! it is told. When the law's torque at the measured state is large ([`loaded`]) and the reply's
-//! torque stays below a tenth of it for [`DISOBEY_CYCLES`] cycles, the driver is sent "enter
+//! torque stays next to nothing (below a tenth of it and below 2 % of the joint's torque limit)
+//! for [`DISOBEY_CYCLES`] cycles, the driver is sent "enter
 //! motor mode" again (safe: the command it then applies is the limited one it ignored); after
 //! [`MAX_REENTRIES`] re-entries that did not help, the hal gives up on the joint: it counts as
 //! lost (every joint damped) and the log names it.
@@ -34,8 +33,11 @@ pub const DISOBEY_CYCLES: u32 = 50;
 pub const MAX_REENTRIES: u32 = 3;
 /// Loaded cycles obeyed in a row after which earlier re-entries are forgotten.
 const FORGIVE_CYCLES: u32 = 20 * DISOBEY_CYCLES;
-/// Reply torque below this fraction of the predicted one counts as not obeying.
+/// Reply torque below this fraction of the predicted one, and below [`IDLE_FRACTION`] of the
+/// joint's torque limit, counts as not obeying.
 const OBEY_FRACTION: f64 = 0.1;
+/// See [`OBEY_FRACTION`].
+const IDLE_FRACTION: f64 = 0.02;
 
 /// Whether the law's torque `tau_nm` is large enough to tell an obeying driver from one that
 /// is not: a fifth of the joint's torque limit, and at least 2 N·m.
@@ -163,6 +165,13 @@ impl Supervisor {
         verdict
     }
 
+    /// Believes a reply [`Supervisor::check`] found a jump, after all (the whole leg moved):
+    /// it becomes the reference.
+    pub fn believe(&mut self, r: &Reading) {
+        self.reference = Some((r.position_rad, r.at_ns));
+        self.implausible_run = 0;
+    }
+
     /// Consecutive implausible replies so far.
     pub fn implausible_run(&self) -> u32 {
         self.implausible_run
@@ -185,7 +194,11 @@ impl Supervisor {
         if !loaded(tau, &self.limits) {
             return Obedience::Fine;
         }
-        if reply_torque_nm.abs() >= OBEY_FRACTION * tau.abs() {
+        // An idle driver reports next to no torque; one whose torque merely differs from the
+        // prediction (the velocity term, friction, a plant that models the leg differently)
+        // is still obeying.
+        let idle_nm = (OBEY_FRACTION * tau.abs()).min(IDLE_FRACTION * self.limits.torque_max_nm);
+        if reply_torque_nm.abs() >= idle_nm {
             self.disobeying_cycles = 0;
             self.awaiting = false;
             self.obeying_cycles = self.obeying_cycles.saturating_add(1);
@@ -237,6 +250,7 @@ mod tests {
             torque_max_nm: 100.0,
             kp_max: 500.0,
             kd_max: 5.0,
+            whole_law: true,
         }
     }
 

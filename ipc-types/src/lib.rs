@@ -191,8 +191,9 @@ pub struct HalCounters {
     pub nonfinite_commands: u64,
     /// Joint-cycles a joint was measured beyond its position limits (and damped).
     pub beyond_limits: u64,
-    /// Replies dropped as implausible (position outside the limits' margin, a jump the motor
-    /// cannot make in the time since the last reply, torque beyond the motor's range).
+    /// Replies judged implausible: a position outside the limits' margin or a jump the motor
+    /// cannot make in the time since the last reply (counted, still passed on), a torque beyond
+    /// the motor's range (dropped).
     pub implausible_replies: u64,
     /// "Enter motor mode" re-sent to a driver that stopped following its commands.
     pub motor_mode_reentries: u64,
@@ -221,10 +222,10 @@ pub mod hal_flags {
     pub const NON_FINITE: u32 = 32;
     /// A joint is measured beyond its position limits and damped (see [`super::joint_flags`]).
     pub const BEYOND_LIMITS: u32 = 64;
-    /// A joint's reply was dropped as implausible this cycle.
+    /// A joint's reply was implausible this cycle (see [`super::HalCounters::implausible_replies`]).
     pub const IMPLAUSIBLE: u32 = 128;
-    /// A driver stopped following its commands or kept replying implausibly: the hal gave up
-    /// on it and damps every joint (the hal's log names the joint).
+    /// A driver stopped following its commands, or kept replying with torques no motor makes:
+    /// the hal gave up on it and damps every joint (the hal's log names the joint).
     pub const DRIVER_FAULT: u32 = 256;
     /// The last command sample was for another robot description: dropped.
     pub const FOREIGN_COMMAND: u32 = 512;
@@ -236,7 +237,7 @@ pub mod joint_flags {
     pub const LIMITED: u8 = 1;
     /// Measured beyond its position limits: damped.
     pub const BEYOND_LIMITS: u8 = 2;
-    /// This cycle's reply was implausible and dropped (the values are the last good ones).
+    /// This cycle's reply was implausible (see [`super::HalCounters::implausible_replies`]).
     pub const IMPLAUSIBLE: u8 = 4;
     /// The driver does not follow its commands (re-entering motor mode, or given up).
     pub const DISOBEYING: u8 = 8;

@@ -121,6 +121,33 @@ mod tests {
     }
 
     #[test]
+    fn a_node_counter_file_of_another_user_is_refused_and_our_own_made_private() {
+        use std::os::unix::fs::PermissionsExt;
+        let instance = format!("mgmt{}", std::process::id());
+        let path = format!(
+            "/dev/shm/keel_{instance}_{}_node.0_10_0.global_mgmt",
+            "0123456789abcdef0123456789abcdef01234567"
+        );
+        std::fs::write(&path, [0xFFu8; 16]).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o666)).unwrap();
+        assert_eq!(global_mgmt_files(&instance).len(), 1);
+        // Another instance whose name starts the same is not matched.
+        assert!(global_mgmt_files(&instance[..instance.len() - 1]).is_empty());
+        guard_global_mgmt(&instance).unwrap();
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } == 0 {
+            std::os::unix::fs::chown(&path, Some(65534), None).unwrap();
+            let e = guard_global_mgmt(&instance).unwrap_err().to_string();
+            assert!(e.contains("owned by uid 65534"), "{e}");
+        } else {
+            eprintln!("skipped the other-user case: needs root to give a file away");
+        }
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
     fn bus_service_names_embed_the_bus() {
         assert_eq!(can_bus_frames("vcan0"), "can_vcan0");
         assert_ne!(can_bus_frames("a"), can_bus_event("a"));
@@ -211,7 +238,7 @@ fn guard_global_mgmt(instance: &str) -> Result<(), IpcError> {
     Ok(())
 }
 
-/// The iceoryx2 node-counter files of `instance` in `/dev/shm` (see [`guard_global_mgmt`]).
+/// The iceoryx2 node-counter files of `instance` in `/dev/shm` (which [`node`] guards).
 pub fn global_mgmt_files(instance: &str) -> Vec<std::path::PathBuf> {
     let prefix = format!("keel_{instance}_");
     let Ok(dir) = std::fs::read_dir("/dev/shm") else {

@@ -617,8 +617,9 @@ impl<B: CanBus> Hal<B> {
                 match self.supervisors[i].check(&reading) {
                     Verdict::Plausible => {}
                     Verdict::Torque(_) => {
-                        // No motor produces it: never fed to the controller.
-                        self.reject(i);
+                        // No motor produces it: never fed to the controller (the joint keeps
+                        // its last good values and goes stale).
+                        self.flag_implausible(i);
                         return;
                     }
                     Verdict::Jump { .. } | Verdict::OutsideWindow(_) => {
@@ -658,11 +659,6 @@ impl<B: CanBus> Hal<B> {
         self.counters.implausible_replies += 1;
         self.cycle_flags |= hal_flags::IMPLAUSIBLE;
         self.joint_flags[i] |= joint_flags::IMPLAUSIBLE;
-    }
-
-    /// A reply not fed to the controller: the joint keeps its last good values and goes stale.
-    fn reject(&mut self, i: usize) {
-        self.flag_implausible(i);
     }
 
     fn finish_state(&mut self, command_seq: u64, flags: u32) {

@@ -48,7 +48,15 @@ impl Hold {
         self.left = self.cycles;
     }
 
-    /// A command arrived, or something else (a lost joint) overrides the hold: stop holding.
+    /// The pose to hold from now on, the hold's time left unchanged (a hold resumed after a
+    /// gap holds where the joints are, not where they were).
+    pub fn rebase(&mut self, pose_rad: &[f64]) {
+        let n = pose_rad.len().min(MAX_JOINTS);
+        self.pose_rad[..n].copy_from_slice(&pose_rad[..n]);
+    }
+
+    /// A command arrived, or something else (non-finite commands) overrides the hold: stop
+    /// holding.
     pub fn cancel(&mut self) {
         self.left = 0;
     }

@@ -63,6 +63,12 @@ pub fn all_joints(n: usize) -> JointMask {
     if n >= 64 { u64::MAX } else { (1u64 << n) - 1 }
 }
 
+/// Frames per joint a cycle takes at most from a backlog of replies ([`Hal::collect_replies`]).
+pub const BACKLOG_PER_JOINT: usize = 16;
+
+/// The longest a wait for replies goes without looking for a termination request, ns.
+const TERMINATE_POLL_NS: u64 = 10_000_000;
+
 /// What kind of batch of frames the hal sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BatchKind {
@@ -122,6 +128,8 @@ pub struct Hal<B: CanBus> {
     joint_lost: bool,
     /// Holding the last measured pose while the controller is silent (`on_controller_loss`).
     hold: crate::absence::Hold,
+    /// A hold interrupted by a lost joint, to resume at the pose measured then.
+    hold_suspended: bool,
     counters: HalCounters,
     seq: u64,
     /// What [`Hal::send_cycle`] leaves for [`Hal::finish_cycle`].
@@ -129,10 +137,14 @@ pub struct Hal<B: CanBus> {
     cycle_command_seq: u64,
     /// Per-joint supervision of the drivers' replies and obedience.
     supervisors: Vec<Supervisor>,
-    /// The command each joint was sent this cycle (for the obedience check).
+    /// The command each joint was sent this cycle and the one before (for the obedience
+    /// check: a reply's torque answers the earlier one).
     sent: [JointCommand; MAX_JOINTS],
+    sent_before: [JointCommand; MAX_JOINTS],
     /// Whether this cycle sent commands the drivers must follow (not start-up or shutdown).
     supervising: bool,
+    /// In [`Hal::start`]: a termination request ends a wait for replies.
+    starting: bool,
     /// Joints to send "enter motor mode" again at the next cycle.
     reenter: JointMask,
     /// The last command sample had a non-finite value: every joint damped until a good one.
@@ -200,6 +212,7 @@ impl<B: CanBus> Hal<B> {
                 cfg.damping_kd_nm_s_per_rad,
                 cfg.hold_cycles(),
             ),
+            hold_suspended: false,
             counters: HalCounters::default(),
             seq: 0,
             cycle_flags: 0,
@@ -210,7 +223,9 @@ impl<B: CanBus> Hal<B> {
                 .map(|j| Supervisor::new(JointLimits::of(j), j.motor.torque_max_nm))
                 .collect(),
             sent: [JointCommand::default(); MAX_JOINTS],
+            sent_before: [JointCommand::default(); MAX_JOINTS],
             supervising: false,
+            starting: false,
             reenter: 0,
             nonfinite: false,
             joint_flags: [0; MAX_JOINTS],
@@ -247,6 +262,19 @@ impl<B: CanBus> Hal<B> {
     /// Start-up: "enter motor mode" on every joint, requiring a reply from each; the replies
     /// fill the first state sample. A silent motor stops start-up with an error naming it.
     pub fn start(
+        &mut self,
+        reply_timeout_ns: u64,
+        attempts: u32,
+        robot: &RobotConfig,
+        wait: &mut impl ReplyWait<B>,
+    ) -> Result<(), HalError> {
+        self.starting = true;
+        let started = self.try_start(reply_timeout_ns, attempts, robot, wait);
+        self.starting = false;
+        started
+    }
+
+    fn try_start(
         &mut self,
         reply_timeout_ns: u64,
         attempts: u32,
@@ -377,12 +405,27 @@ impl<B: CanBus> Hal<B> {
             }
         }
         // Safety rule: with a joint lost (e.g. its bus down) the robot cannot be controlled, so
-        // every other joint is damped too, until all answer again; a hold ends there, and
-        // it does not start for a controller that sent non-finite commands.
-        if self.joint_lost || self.nonfinite {
+        // every other joint is damped too, until all answer again. A hold is suspended
+        // meanwhile (its time runs on) and resumes at the pose measured when every joint
+        // answers again: a stall of a few cycles does not turn a held robot into a damped
+        // one that falls. A hold does not start for a controller that sent non-finite commands.
+        if self.nonfinite {
             self.hold.cancel();
         }
-        let holding = self.damping && self.hold.tick();
+        let hold_running = self.damping && self.hold.tick();
+        if !hold_running {
+            self.hold_suspended = false;
+        } else if self.joint_lost {
+            self.hold_suspended = true;
+        } else if self.hold_suspended {
+            self.hold_suspended = false;
+            let mut pose = [0.0; MAX_JOINTS];
+            for (p, j) in pose.iter_mut().zip(&self.state.joints[..n]) {
+                *p = j.position_rad;
+            }
+            self.hold.rebase(&pose[..n]);
+        }
+        let holding = hold_running && !self.joint_lost;
         let damp = (self.damping || self.joint_lost || self.nonfinite) && !holding;
         self.cycle_command_seq = match (&self.last_command, damp) {
             (Some(c), false) => c.header.seq,
@@ -431,6 +474,7 @@ impl<B: CanBus> Hal<B> {
                     self.counters.motor_mode_reentries += 1;
                 }
             }
+            self.sent_before[i] = self.sent[i];
             self.sent[i] = js;
             if self.send_command(i, &js) {
                 sent |= 1 << i;
@@ -461,18 +505,45 @@ impl<B: CanBus> Hal<B> {
     /// allocates: no; blocks: until the deadline at most.
     pub fn collect_replies(&mut self, expected: JointMask, deadline_ns: u64) {
         loop {
-            // The deadline check matters under a flood, when frames never stop arriving.
-            if self.all_replied(expected) || ipc_types::monotonic_ns() >= deadline_ns {
+            if self.all_replied(expected) {
+                self.take_backlog();
                 return;
             }
-            match self.buses.recv_until(deadline_ns) {
-                Ok(None) => return,
+            // The deadline check matters under a flood, when frames never stop arriving. During
+            // start-up a termination request ends the wait too, so that an attempt with a long
+            // timeout does not hold the shutdown: the wait goes in slices of at most
+            // TERMINATE_POLL_NS, as the signal may be delivered to another thread. (Shutdown
+            // itself waits for its replies.)
+            let now = ipc_types::monotonic_ns();
+            if now >= deadline_ns || (self.starting && keel_daemon::terminate_requested()) {
+                return;
+            }
+            match self
+                .buses
+                .recv_until(deadline_ns.min(now.saturating_add(TERMINATE_POLL_NS)))
+            {
+                Ok(None) => {}
                 Ok(Some((bus, frame))) => self.accept(bus, &frame),
                 Err(_) => {
                     // A bus that fails to receive stays silent; its joints go stale. Avoid
                     // spinning on a broken bus until the deadline by yielding once.
                     std::thread::yield_now();
                 }
+            }
+        }
+    }
+
+    /// Takes the replies already received behind each joint's first of the cycle, without
+    /// waiting: the newest reply wins. A bus or plant that stalled answers the commands it
+    /// missed all at once; taking one reply per cycle would leave the hal reading replies that
+    /// many cycles old for good (and, the drivers having gone limp during the stall, reading
+    /// zero torque from drivers that obey). At most [`BACKLOG_PER_JOINT`] frames per joint and
+    /// cycle, so that a flood cannot hold the cycle. allocates: no, blocks: no.
+    fn take_backlog(&mut self) {
+        for _ in 0..BACKLOG_PER_JOINT * self.map.len() {
+            match self.buses.try_recv_any() {
+                Ok(Some((bus, frame))) => self.accept(bus, &frame),
+                Ok(None) | Err(_) => return,
             }
         }
     }
@@ -505,6 +576,27 @@ impl<B: CanBus> Hal<B> {
                 self.silent_cycles[i] = self.silent_cycles[i].saturating_add(1);
             }
         }
+        if self.supervising {
+            // Obedience, once per cycle on the cycle's last reply (a backlog of replies after
+            // a stall counts as one).
+            for i in 0..n {
+                if !self.replied[i] {
+                    self.supervisors[i].silent();
+                    continue;
+                }
+                let j = &self.state.joints[i];
+                let o = self.supervisors[i].obeyed(
+                    &self.sent_before[i],
+                    &self.sent[i],
+                    j.position_rad,
+                    j.velocity_rad_s,
+                    j.torque_nm,
+                );
+                if o == Obedience::Reenter {
+                    self.reenter |= 1 << i;
+                }
+            }
+        }
         let mut lost = false;
         for i in 0..n {
             let sup = &self.supervisors[i];
@@ -533,7 +625,7 @@ impl<B: CanBus> Hal<B> {
     }
 
     /// Shutdown: one damping batch, then "exit motor mode" on every joint, each waited for
-    /// `reply_timeout_ns` at most.
+    /// `reply_timeout_ns` at most (the replies of the motors that ever answered).
     pub fn shutdown(&mut self, reply_timeout_ns: u64, wait: &mut impl ReplyWait<B>) {
         let n = self.map.len();
         for exit in [false, true] {
@@ -553,11 +645,16 @@ impl<B: CanBus> Hal<B> {
                 }
             }
             self.buses.flush();
+            // Only motors that ever answered are waited for: after a start-up cut short, one
+            // that never did would hold the shutdown for the whole timeout, twice.
+            let answered_ever = (0..n)
+                .filter(|&i| self.ever_replied[i])
+                .fold(0, |m, i| m | 1 << i);
             wait.await_replies(
                 self,
                 Batch {
                     kind: BatchKind::Control,
-                    sent,
+                    sent: sent & answered_ever,
                     deadline_ns: ipc_types::monotonic_ns().saturating_add(reply_timeout_ns),
                 },
             );
@@ -638,17 +735,6 @@ impl<B: CanBus> Hal<B> {
                 s.torque_nm = j.torque_nm;
                 self.replied[i] = true;
                 self.ever_replied[i] = true;
-                if self.supervising {
-                    let o = self.supervisors[i].obeyed(
-                        &self.sent[i],
-                        j.position_rad,
-                        j.velocity_rad_s,
-                        j.torque_nm,
-                    );
-                    if o == Obedience::Reenter {
-                        self.reenter |= 1 << i;
-                    }
-                }
             }
             Err(_) => self.counters.frames_malformed += 1,
         }
@@ -1078,6 +1164,47 @@ mod tests {
     }
 
     #[test]
+    fn a_backlog_of_replies_is_taken_at_once_and_the_newest_wins() {
+        let r = RobotConfig::reference();
+        let mut h = hal(&r, &[]);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        let fresh = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        // Five replies of every joint to earlier frames (drivers that stalled, each shaft 0.05 rad
+        // elsewhere back then) wait ahead of this cycle's.
+        for j in &r.joints {
+            let d = driver(&mut h, &r, &j.name);
+            let shaft = d.shaft();
+            d.set_shaft(JointReading {
+                position_rad: shaft.position_rad + 0.05,
+                ..shaft
+            });
+            let stale: Vec<_> = (0..5)
+                .map(|_| {
+                    d.on_frame(&mit::special_frame(j.can_id, Special::EnterMotorMode))
+                        .unwrap()
+                        .reply
+                })
+                .collect();
+            d.set_shaft(shaft);
+            h.buses_mut().bus_mut(j.bus).inject.extend(stale);
+        }
+        let s = *h.cycle(Some(&command(&r, 2, 10.0)), soon());
+        for (i, j) in r.joints.iter().enumerate() {
+            assert_eq!(
+                s.joints[i].position_rad, fresh.joints[i].position_rad,
+                "{}: the newest reply wins",
+                j.name
+            );
+        }
+        for b in 0..r.buses.len() {
+            assert!(
+                h.buses_mut().bus_mut(b).rx.is_empty(),
+                "a backlog left for the next cycles"
+            );
+        }
+    }
+
+    #[test]
     fn a_driver_that_left_motor_mode_is_noticed_and_reentered() {
         let r = RobotConfig::reference();
         let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
@@ -1340,6 +1467,69 @@ mod tests {
             "the hold is bounded"
         );
         assert_eq!(decode_last(&mut h, &r, 0).kp_nm_per_rad, 0.0);
+        assert_eq!(s.counters.watchdog_trips, 1);
+    }
+
+    #[test]
+    fn a_joint_lost_during_a_hold_suspends_it_and_the_hold_resumes_where_the_joints_are() {
+        let r = RobotConfig::reference();
+        let cfg = HalConfig {
+            on_controller_loss: crate::absence::ControllerLoss::Hold,
+            hold_s: 1.0,
+            ..HalConfig::default()
+        };
+        let mut h = hal_with(&r, &[], &cfg);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        for _ in 0..3 {
+            h.cycle(None, soon());
+        }
+        let s = *h.cycle(None, soon());
+        assert_ne!(s.hal_flags & hal_flags::HOLDING, 0, "holding");
+        // The knee's driver falls silent (a stalled bus): every joint damped, hold or not.
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let (id, bus) = (r.joints[knee].can_id, r.joints[knee].bus);
+        h.buses_mut().bus_mut(bus).silent.push(id);
+        for _ in 0..cfg.watchdog_ticks + 2 {
+            h.cycle(None, soon());
+        }
+        let s = *h.state();
+        assert_eq!(
+            s.hal_flags & (hal_flags::HOLDING | hal_flags::DAMPING | hal_flags::JOINT_LOST),
+            hal_flags::DAMPING | hal_flags::JOINT_LOST
+        );
+        assert_eq!(decode_last(&mut h, &r, 0).kp_nm_per_rad, 0.0);
+        // Meanwhile the joints moved; the knee answers again: the hold resumes, at the pose
+        // measured now.
+        for j in &r.joints {
+            let d = driver(&mut h, &r, &j.name);
+            let shaft = d.shaft();
+            d.set_shaft(JointReading {
+                position_rad: shaft.position_rad + 0.04,
+                ..shaft
+            });
+        }
+        h.buses_mut().bus_mut(bus).silent.clear();
+        h.cycle(None, soon());
+        let measured: Vec<f64> = h.state().joints[..r.joints.len()]
+            .iter()
+            .map(|j| j.position_rad)
+            .collect();
+        let s = *h.cycle(None, soon());
+        assert_eq!(
+            s.hal_flags & (hal_flags::HOLDING | hal_flags::DAMPING),
+            hal_flags::HOLDING,
+            "the hold resumed"
+        );
+        for (j, q) in measured.iter().enumerate() {
+            let m = decode_last(&mut h, &r, j);
+            assert!(m.kp_nm_per_rad > 0.0, "joint {j}: {m:?}");
+            let joint_q = r.joints[j].direction * (m.position_rad - r.joints[j].zero_offset_rad);
+            assert!(
+                (joint_q - q).abs() < 1e-3,
+                "joint {j}: holds {joint_q}, measured {q}"
+            );
+        }
         assert_eq!(s.counters.watchdog_trips, 1);
     }
 }

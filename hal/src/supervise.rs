@@ -12,12 +12,22 @@
 //!
 //! **Obedience.** A driver in motor mode produces the torque of its MIT law; one that left
 //! motor mode (a stray "exit motor mode" frame, a reset) replies with near-zero torque whatever
-//! it is told. When the law's torque at the measured state is large ([`loaded`]) and the reply's
-//! torque stays next to nothing (below a tenth of it and below 2 % of the joint's torque limit)
-//! for [`DISOBEY_CYCLES`] cycles, the driver is sent "enter
-//! motor mode" again (safe: the command it then applies is the limited one it ignored); after
-//! [`MAX_REENTRIES`] re-entries that did not help, the hal gives up on the joint: it counts as
-//! lost (every joint damped) and the log names it.
+//! it is told. The hal judges each joint once per cycle, on the last reply of the cycle
+//! ([`Supervisor::obeyed`]). A driver's reply carries the torque it produced under the command
+//! before the one it answers, so a cycle is judged only when both that command and this cycle's
+//! ask for a large torque of the same sign at the measured state ([`loaded`]): a step from
+//! damping to a stiff command is no evidence. When the reply's torque stays next to nothing
+//! (below a tenth of the prediction and below 2 % of the joint's torque limit) for
+//! [`DISOBEY_CYCLES`] judged cycles in a row, the driver is sent "enter motor mode" again (safe:
+//! the command it then applies is the limited one it ignored); after [`MAX_REENTRIES`]
+//! re-entries that did not help, the hal gives up on the joint: it counts as lost (every joint
+//! damped) and the log names it.
+//!
+//! In a row means that any other cycle (obeyed, lightly loaded, or without a reply) starts the
+//! count again. A stalled bus or plant is what that rules out: the drivers time out and go limp
+//! meanwhile, as they should, and the backlog of their replies then arrives at once, each with
+//! zero torque. Counted per reply and without the run, a few such stalls added up to a "driver
+//! that ignores its commands" and, after three re-entries, a hal that dropped a healthy robot.
 
 use crate::safety::{JointLimits, predicted_torque_nm};
 use ipc_types::JointCommand;
@@ -177,12 +187,15 @@ impl Supervisor {
         self.implausible_run
     }
 
-    /// After a cycle's reply: `sent` is the command the driver was sent last cycle (already
-    /// limited), `measured` the reply's reading the law acted on (position, velocity) and
-    /// `reply_torque_nm` what it reports. allocates: no, blocks: no.
+    /// A cycle's last reply: `before` is the command the driver was sent the cycle before (the
+    /// one its reported torque answers), `now` this cycle's (both already limited), `q_rad` and
+    /// `qd_rad_s` the reply's position and velocity, `reply_torque_nm` its torque. Call it once
+    /// per cycle per joint that answered; [`Supervisor::silent`] for one that did not.
+    /// allocates: no, blocks: no.
     pub fn obeyed(
         &mut self,
-        sent: &JointCommand,
+        before: &JointCommand,
+        now: &JointCommand,
         q_rad: f64,
         qd_rad_s: f64,
         reply_torque_nm: f64,
@@ -190,14 +203,21 @@ impl Supervisor {
         if self.given_up {
             return Obedience::GiveUp;
         }
-        let tau = predicted_torque_nm(sent, q_rad, qd_rad_s);
-        if !loaded(tau, &self.limits) {
+        let tau_before = predicted_torque_nm(before, q_rad, qd_rad_s);
+        let tau_now = predicted_torque_nm(now, q_rad, qd_rad_s);
+        if !loaded(tau_before, &self.limits)
+            || !loaded(tau_now, &self.limits)
+            || tau_before.signum() != tau_now.signum()
+        {
+            // Tells nothing, and breaks a run of ignored commands.
+            self.disobeying_cycles = 0;
             return Obedience::Fine;
         }
+        let tau = tau_before.abs().min(tau_now.abs());
         // An idle driver reports next to no torque; one whose torque merely differs from the
         // prediction (the velocity term, friction, a plant that models the leg differently)
         // is still obeying.
-        let idle_nm = (OBEY_FRACTION * tau.abs()).min(IDLE_FRACTION * self.limits.torque_max_nm);
+        let idle_nm = (OBEY_FRACTION * tau).min(IDLE_FRACTION * self.limits.torque_max_nm);
         if reply_torque_nm.abs() >= idle_nm {
             self.disobeying_cycles = 0;
             self.awaiting = false;
@@ -223,6 +243,12 @@ impl Supervisor {
             self.awaiting = true;
             Obedience::Reenter
         }
+    }
+
+    /// A cycle in which the joint did not answer (or answered only implausibly): it breaks a
+    /// run of ignored commands. allocates: no, blocks: no.
+    pub fn silent(&mut self) {
+        self.disobeying_cycles = 0;
     }
 
     /// Whether the hal gave up on this joint.
@@ -318,16 +344,16 @@ mod tests {
         };
         // 50 N·m predicted at q = 0.5, the reply says 45: obeying.
         for _ in 0..500 {
-            assert_eq!(s.obeyed(&cmd, 0.5, 0.0, 45.0), Obedience::Fine);
+            assert_eq!(s.obeyed(&cmd, &cmd, 0.5, 0.0, 45.0), Obedience::Fine);
         }
         assert!(!s.disobeying());
         // A light load tells nothing: 10 N·m predicted, below a fifth of 100.
         for _ in 0..500 {
-            assert_eq!(s.obeyed(&cmd, 0.9, 0.0, 0.0), Obedience::Fine);
+            assert_eq!(s.obeyed(&cmd, &cmd, 0.9, 0.0, 0.0), Obedience::Fine);
         }
         let mut actions = Vec::new();
         for _ in 0..(DISOBEY_CYCLES * (MAX_REENTRIES + 1)) {
-            let o = s.obeyed(&cmd, 0.5, 0.0, 0.3);
+            let o = s.obeyed(&cmd, &cmd, 0.5, 0.0, 0.3);
             if o != Obedience::Fine {
                 actions.push(o);
             }
@@ -354,7 +380,7 @@ mod tests {
         };
         let drop_out = |s: &mut Supervisor| {
             (0..DISOBEY_CYCLES)
-                .map(|_| s.obeyed(&cmd, 0.5, 0.0, 0.0))
+                .map(|_| s.obeyed(&cmd, &cmd, 0.5, 0.0, 0.0))
                 .filter(|o| *o != Obedience::Fine)
                 .collect::<Vec<_>>()
         };
@@ -362,9 +388,65 @@ mod tests {
             assert_eq!(drop_out(&mut s), [Obedience::Reenter]);
             assert!(s.disobeying());
             for _ in 0..FORGIVE_CYCLES {
-                assert_eq!(s.obeyed(&cmd, 0.5, 0.0, 48.0), Obedience::Fine);
+                assert_eq!(s.obeyed(&cmd, &cmd, 0.5, 0.0, 48.0), Obedience::Fine);
             }
             assert!(!s.disobeying());
         }
+    }
+
+    #[test]
+    fn only_ignored_commands_in_a_row_count() {
+        let mut s = Supervisor::new(lim(), 144.0);
+        let cmd = JointCommand {
+            position_rad: 1.0,
+            kp_nm_per_rad: 100.0,
+            ..Default::default()
+        };
+        // Bursts of 40 ignored cycles (a plant that stalled, its drivers limp meanwhile), each
+        // broken by an obeyed cycle, an unloaded one or a cycle without a reply: never a
+        // re-entry, however many.
+        for k in 0..300 {
+            for _ in 0..DISOBEY_CYCLES - 10 {
+                assert_eq!(s.obeyed(&cmd, &cmd, 0.5, 0.0, 0.0), Obedience::Fine);
+            }
+            match k % 3 {
+                0 => assert_eq!(s.obeyed(&cmd, &cmd, 0.5, 0.0, 48.0), Obedience::Fine),
+                1 => assert_eq!(s.obeyed(&cmd, &cmd, 0.95, 0.0, 0.0), Obedience::Fine),
+                _ => s.silent(),
+            }
+        }
+        assert!(!s.given_up());
+        // Without the break, the run reaches DISOBEY_CYCLES.
+        let o: Vec<_> = (0..DISOBEY_CYCLES)
+            .map(|_| s.obeyed(&cmd, &cmd, 0.5, 0.0, 0.0))
+            .filter(|o| *o != Obedience::Fine)
+            .collect();
+        assert_eq!(o, [Obedience::Reenter]);
+    }
+
+    #[test]
+    fn a_step_from_damping_to_a_stiff_command_is_not_judged() {
+        let mut s = Supervisor::new(lim(), 144.0);
+        let damping = JointCommand {
+            kd_nm_s_per_rad: 2.0,
+            ..Default::default()
+        };
+        let stiff = JointCommand {
+            position_rad: 1.0,
+            kp_nm_per_rad: 100.0,
+            ..Default::default()
+        };
+        let pull = JointCommand {
+            position_rad: 0.0,
+            kp_nm_per_rad: 100.0,
+            ..Default::default()
+        };
+        // The reply still carries the damped torque (0): one command later it is judged.
+        for _ in 0..10 * DISOBEY_CYCLES {
+            assert_eq!(s.obeyed(&damping, &stiff, 0.5, 0.0, 0.0), Obedience::Fine);
+            // A reversal (+50 N·m before, −50 now) tells nothing either.
+            assert_eq!(s.obeyed(&stiff, &pull, 0.5, 0.0, 0.0), Obedience::Fine);
+        }
+        assert!(!s.disobeying());
     }
 }

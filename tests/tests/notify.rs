@@ -265,3 +265,54 @@ fn controller_is_ready_only_after_its_first_joint_state() {
     let running = m.collect(Duration::from_millis(500));
     assert!(count(&running, "WATCHDOG=1") >= 5, "{running:?}");
 }
+
+/// SIGTERM while the hal waits for its motors (no plant: none answers; 1000 attempts of 5 s
+/// each) ends it at once: it leaves motor mode, says STOPPING=1, never READY=1, and exits 0.
+/// Before, the signal was seen only between attempts, 5 s later.
+#[test]
+fn a_hal_told_to_stop_during_start_up_stops_at_once() {
+    let _lock = sim_lock();
+    let mut m = Manager::new("termstart");
+    let text = std::fs::read_to_string(&m.config).unwrap().replace(
+        "[hal]\n",
+        "[hal]\nstartup_reply_timeout_ms = 5000.0\nstartup_attempts = 1000\n",
+    );
+    std::fs::write(&m.config, text).unwrap();
+    let hal = m.start("keel-hal", &[], true);
+    // Well inside the first attempt.
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        m.children[hal].try_wait().unwrap().is_none(),
+        "the hal did not wait for its motors:\n{}",
+        m.log("keel-hal")
+    );
+    let t0 = Instant::now();
+    m.signal(hal, libc::SIGTERM);
+    let status = loop {
+        if let Some(s) = m.children[hal].try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(4),
+            "still waiting for motors 4 s after SIGTERM:\n{}",
+            m.log("keel-hal")
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let took = t0.elapsed();
+    eprintln!("hal exited {took:?} after SIGTERM during start-up: {status}");
+    assert!(status.success(), "{status}:\n{}", m.log("keel-hal"));
+    assert!(
+        took < Duration::from_millis(1000),
+        "exit took {took:?} after SIGTERM"
+    );
+    let msgs = m.collect(Duration::from_millis(50));
+    assert_eq!(count(&msgs, "READY=1"), 0, "READY without motors: {msgs:?}");
+    assert_eq!(count(&msgs, "STOPPING=1"), 1, "{msgs:?}");
+    assert!(
+        m.log("keel-hal")
+            .contains("termination requested during start-up"),
+        "{}",
+        m.log("keel-hal")
+    );
+}

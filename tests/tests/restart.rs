@@ -282,7 +282,15 @@ fn a_hal_killed_with_sigkill_is_replaced_and_the_controller_reports_it_and_resum
         assert_eq!(end.state.hal_flags & hal_flags::DAMPING, 0);
     }
     // Every command the new hal carried was computed on the new hal's joints: stamped after its
-    // first state, from a state sequence of its own.
+    // first state, from a state sequence of its own. (The recorder may have missed the first
+    // state or two: the first one seen, back by its sequence number at the 1 kHz period and
+    // one period of slack, bounds when the new hal's first state came.)
+    let first_state_ns = first_new
+        .state
+        .header
+        .stamp_ns
+        .saturating_sub(first_new.state.header.seq * 1_000_000)
+        .max(restart_at);
     let mut carried = 0;
     for m in &after {
         let seq = m.state.command_seq;
@@ -296,8 +304,13 @@ fn a_hal_killed_with_sigkill_is_replaced_and_the_controller_reports_it_and_resum
         if let Some(c) = marks.iter().find(|c| c.command.header.seq == seq) {
             carried += 1;
             assert!(
-                c.command.header.stamp_ns >= first_new.state.header.stamp_ns,
-                "command {seq} predates the new hal"
+                c.command.header.stamp_ns >= first_state_ns,
+                "command {seq} predates the new hal: stamped {:.3} ms after the restart, answering \
+                 state {}; the first state of the new hal seen is {} at {:.3} ms",
+                (c.command.header.stamp_ns as f64 - restart_at as f64) / 1e6,
+                c.command.state_seq,
+                first_new.state.header.seq,
+                (first_new.state.header.stamp_ns as f64 - restart_at as f64) / 1e6,
             );
             assert!(
                 c.command.state_seq < m.state.header.seq.max(1) + 1,
@@ -405,5 +418,62 @@ fn with_hold_the_robot_stands_through_a_controller_restart() {
     assert_eq!(
         end.state.hal_flags & (hal_flags::HOLDING | hal_flags::DAMPING),
         0
+    );
+}
+
+/// A plant that stops for 60 ms now and then (a loaded machine: the plant is not a real-time
+/// process) is a robot whose drivers go limp after their timeout and then answer the commands
+/// they missed all at once, each reply with zero torque. The hal must see joints that stopped
+/// answering (damping, then commands again), never drivers that ignore their commands: before
+/// the fix it took the backlog one reply per cycle, judged each stale zero-torque reply as an
+/// ignored command, re-entered motor mode on healthy drivers within a second and then gave up
+/// on one, dropping the robot.
+#[test]
+fn a_plant_that_stalls_now_and_then_is_not_taken_for_drivers_that_ignore_their_commands() {
+    let _lock = sim_lock();
+    let (mut stack, rec) = balancing_stack("stall", "");
+    let plant = stack
+        .procs
+        .iter()
+        .find(|(n, _)| n == "keel-plant")
+        .map(|(_, c)| c.id() as i32)
+        .unwrap();
+    let start = rec.marks().last().unwrap().state.counters;
+    for _ in 0..12 {
+        std::thread::sleep(Duration::from_millis(300));
+        // SAFETY: plain syscalls on our own child.
+        unsafe { libc::kill(plant, libc::SIGSTOP) };
+        std::thread::sleep(Duration::from_millis(60));
+        unsafe { libc::kill(plant, libc::SIGCONT) };
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    stack.assert_running();
+    let end = rec.marks().last().unwrap().state;
+    let c = end.counters;
+    eprintln!(
+        "joint-loss trips {}, stale replies {}, re-entries {}, driver faults {}",
+        c.joint_loss_trips - start.joint_loss_trips,
+        c.stale_replies - start.stale_replies,
+        c.motor_mode_reentries,
+        c.driver_faults
+    );
+    // The stalls were seen for what they are: joints that stopped answering.
+    assert!(
+        c.joint_loss_trips - start.joint_loss_trips >= 6,
+        "the stalls went unnoticed: {c:?}"
+    );
+    assert_eq!(c.motor_mode_reentries, 0, "{}", stack.logs());
+    assert_eq!(c.driver_faults, 0, "{}", stack.logs());
+    assert_eq!(end.hal_flags & hal_flags::DRIVER_FAULT, 0);
+    // And the hal reads fresh replies again, not a backlog.
+    let last_seq = end.header.seq;
+    std::thread::sleep(Duration::from_millis(200));
+    let later = rec.marks().last().unwrap().state;
+    assert!(later.header.seq > last_seq + 100, "the hal stopped cycling");
+    assert_eq!(
+        later.hal_flags & hal_flags::JOINT_LOST,
+        0,
+        "{}",
+        stack.logs()
     );
 }

@@ -261,6 +261,14 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
             .get("keel-plant_caps")
             .contains("CapEff:0000000000000000")
     );
+    // (Its scheduling comes from the unit, CPUSchedulingPolicy=fifo, priority 85.)
+    let threads = facts.all("keel-plant_thread");
+    assert!(
+        threads
+            .iter()
+            .any(|t| t.split_whitespace().take(3).collect::<Vec<_>>()[1..] == ["1", "85"]),
+        "keel-plant: not at SCHED_FIFO 85: {threads:?}"
+    );
 
     // Each kill: [kill time, new process started, new process active, NRestarts].
     let restarted = |name: &str| {

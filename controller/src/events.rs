@@ -82,9 +82,14 @@ impl ControllerWatch {
             ControllerMode::Fault => {
                 let (code, joint) = (now.fault, now.fault_joint);
                 self.log(Kind::Fault, true, || {
+                    let code = FaultCode::from_u32(code).unwrap_or_default();
+                    let waits = if code == FaultCode::NotStanding {
+                        " (the robot does not stand: balancing starts once it does)"
+                    } else {
+                        ""
+                    };
                     format!(
-                        "fault {:?} (joint/leg {joint}): not commanding, the hal's watchdog damps",
-                        FaultCode::from_u32(code).unwrap_or_default()
+                        "fault {code:?} (joint/leg {joint}): not commanding, the hal's watchdog damps{waits}"
                     )
                 })
             }

@@ -235,6 +235,8 @@ pub struct Tick {
     hal_lost: bool,
     /// The balance state belongs to the hal that was lost: [`Tick::rearm`] before resuming.
     needs_rearm: bool,
+    /// `[controller] start_lean_deg`.
+    start_lean_deg: f64,
     /// Times a hal answered again after being lost.
     hal_returns: u64,
     period_s: f64,
@@ -316,6 +318,7 @@ impl Tick {
             hal_lost_limit: params.hal_lost_ticks,
             hal_lost: false,
             needs_rearm: false,
+            start_lean_deg: params.start_lean_deg,
             hal_returns: 0,
             period_s: 1.0 / params.rate_hz,
             last_state_seq: 0,
@@ -405,7 +408,14 @@ impl Tick {
             let cmd = *c.read();
             self.ctrl.offer_command(&cmd);
         }
-        if fresh {
+        if fresh && !self.started && self.ctrl.lean_deg(&self.q[..n]) > self.start_lean_deg {
+            // A robot that does not stand (fallen while no controller ran, or while the hal
+            // was gone) is not balanced as if it stood: nothing is commanded, so the hal's
+            // watchdog damps it, and balance starts once it stands again.
+            self.telemetry.mode = ControllerMode::Fault as u32;
+            self.telemetry.fault = ipc_types::FaultCode::NotStanding as u32;
+            self.telemetry.fault_joint = 0;
+        } else if fresh {
             let plan = match self.mpc.as_mut() {
                 Some(link) => {
                     let reply = link.replies.read();

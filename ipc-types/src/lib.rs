@@ -361,6 +361,10 @@ pub enum FaultCode {
     /// A stance leg cannot hold the pelvis upright over its foot (`fault_joint`: the leg,
     /// 0 left, 1 right).
     PostureUnreachable = 6,
+    /// The robot does not stand: at the start of balancing (start-up, or a hal that came back)
+    /// the CoM leans more than `[controller] start_lean_deg` over its support. The controller
+    /// commands nothing and waits until it stands.
+    NotStanding = 7,
 }
 
 impl FaultCode {
@@ -374,6 +378,7 @@ impl FaultCode {
             Self::NonFiniteVelocity,
             Self::NonFiniteTorque,
             Self::PostureUnreachable,
+            Self::NotStanding,
         ]
         .into_iter()
         .find(|c| *c as u32 == v)

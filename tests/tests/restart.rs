@@ -399,9 +399,20 @@ fn with_hold_the_robot_stands_through_a_controller_restart() {
     let (killed_at, restart_at) = replace_controller(&mut stack, &rec);
     let marks = rec.marks();
     let gap = gap_marks(&marks, killed_at, restart_at);
+    // A joint lost for a few cycles (the plant late on a busy machine) damps every joint and
+    // suspends the hold, by design (the hal's cycle tests): allowed, but not most of the gap.
+    let lost = gap
+        .iter()
+        .filter(|m| m.state.hal_flags & hal_flags::JOINT_LOST != 0)
+        .count();
+    assert!(
+        lost * 5 < gap.len(),
+        "{lost} of {} marks lost a joint",
+        gap.len()
+    );
     let not_holding: Vec<_> = gap
         .iter()
-        .filter(|m| m.state.hal_flags & hal_flags::HOLDING == 0)
+        .filter(|m| m.state.hal_flags & (hal_flags::HOLDING | hal_flags::JOINT_LOST) == 0)
         .map(|m| ((m.at_ns - killed_at) / 1000, m.state.hal_flags))
         .take(5)
         .collect();
@@ -476,4 +487,44 @@ fn a_plant_that_stalls_now_and_then_is_not_taken_for_drivers_that_ignore_their_c
         "{}",
         stack.logs()
     );
+}
+
+/// A controller started on a robot that fell meanwhile (damped while no controller ran, as the
+/// systemd VM run saw) must not balance it as if it stood: it reports `Fault` (`NotStanding`),
+/// commands nothing, and the hal keeps it damped. Before, it found the frozen pose plausible and
+/// commanded it (−140 N·m at both knees to a robot lying down).
+#[test]
+fn a_controller_restarted_on_a_fallen_robot_does_not_balance_it() {
+    let _lock = sim_lock();
+    let (mut stack, rec) = balancing_stack("fallen", "");
+    stack.kill9("keel-controller");
+    // Damped, the robot falls (its legs hold no position, its ankles no torque).
+    let fell = rec.wait_for(Duration::from_secs(10), |m| m.fell);
+    assert!(
+        fell.is_some(),
+        "the damped robot did not fall: nothing to judge\n{}",
+        stack.logs()
+    );
+    let restart_at = ipc_types::monotonic_ns();
+    stack.start("keel-controller");
+    std::thread::sleep(Duration::from_millis(2000));
+    stack.assert_running();
+    let marks: Vec<Mark> = rec
+        .marks()
+        .into_iter()
+        .filter(|m| m.at_ns > restart_at + 1_000_000_000)
+        .collect();
+    assert!(marks.len() > 100, "{} marks", marks.len());
+    // (The robot-state board still holds the dead controller's last sample: a controller in
+    // Fault publishes none. Its log and the hal say what it does.)
+    for m in &marks {
+        assert_ne!(
+            m.state.hal_flags & hal_flags::DAMPING,
+            0,
+            "the hal commanded"
+        );
+        assert_eq!(m.state.command_seq, 0, "a command reached the motors");
+    }
+    let logs = stack.logs();
+    assert!(logs.contains("fault NotStanding"), "{logs}");
 }

@@ -174,6 +174,7 @@ pub fn fault_name(c: u32) -> &'static str {
         Some(ipc_types::FaultCode::NonFiniteVelocity) => "non_finite_velocity",
         Some(ipc_types::FaultCode::NonFiniteTorque) => "non_finite_torque",
         Some(ipc_types::FaultCode::PostureUnreachable) => "posture_unreachable",
+        Some(ipc_types::FaultCode::NotStanding) => "not_standing",
         None => "unknown",
     }
 }

@@ -180,6 +180,24 @@ pub fn com_world(feet_w: &[[f64; 2]; 2], k: &Kinematics, contact: [bool; 2]) -> 
     [c[0] / n, c[1] / n]
 }
 
+/// How far the CoM leans over the support, degrees from the vertical: the angle between the
+/// vertical and the line from the centre of the ankles in contact to the CoM (0 with no foot in
+/// contact). allocates: no.
+pub fn lean_deg(k: &Kinematics, contact: [bool; 2]) -> f64 {
+    let (mut c, mut n) = (Vector3::zeros(), 0.0);
+    for leg in Leg::BOTH {
+        if contact[leg as usize] {
+            c -= k.ankle[leg as usize];
+            n += 1.0;
+        }
+    }
+    if n == 0.0 {
+        return 0.0;
+    }
+    let c = c / n;
+    c.x.hypot(c.y).atan2(c.z).to_degrees()
+}
+
 impl BalanceController {
     /// Velocity, ZMP, force and capture point for the CoM `com` (world) of this tick, whose
     /// odometry (`self.feet_w`) is already this tick's. allocates: no.
@@ -385,5 +403,25 @@ mod tests {
             assert!((e.capture_point_m[i] - xi).abs() < 1e-12);
         }
         assert_eq!(e.force_n, [0.0; 2], "the observer starts with no force");
+    }
+
+    #[test]
+    fn the_lean_is_the_angle_of_the_com_over_the_centre_of_the_ankles_in_contact() {
+        let (_, ctrl, plant) = reference_controller(&BalanceParams::default());
+        let (q, _) = plant.joint_state();
+        // The standing reference robot: CoM over the ankles' midpoint.
+        assert!(ctrl.lean_deg(&q) < 0.5, "{}", ctrl.lean_deg(&q));
+        // Hand-made ankles (relative to the CoM): 0.1 m forward of the midpoint, 0.7 m below.
+        let mut kin = kinematics(&ctrl.model, &q, [true, true]);
+        kin.ankle = [
+            Vector3::new(-0.1, 0.1, -0.7),
+            Vector3::new(-0.1, -0.1, -0.7),
+        ];
+        let both = (0.1f64).atan2(0.7).to_degrees();
+        assert!((lean_deg(&kin, [true, true]) - both).abs() < 1e-12);
+        // Over the left ankle alone the CoM is also 0.1 m to the right of it.
+        let left = (0.1f64).hypot(0.1).atan2(0.7).to_degrees();
+        assert!((lean_deg(&kin, [true, false]) - left).abs() < 1e-12);
+        assert_eq!(lean_deg(&kin, [false, false]), 0.0);
     }
 }

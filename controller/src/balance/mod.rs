@@ -501,6 +501,15 @@ impl BalanceController {
         self.tick_with_plan(q, qd, tau, dt_s, None, out)
     }
 
+    /// How far the CoM leans over the support the controller assumes now, degrees from the
+    /// vertical through the centre of the ankles in contact, at the joint positions `q`.
+    /// allocates: no.
+    pub fn lean_deg(&self, q: &[f64]) -> f64 {
+        let contact = self.support.contact();
+        let kin = estimate::world_kinematics(&self.model, q, contact, None);
+        estimate::lean_deg(&kin, contact)
+    }
+
     /// One control tick. `q` (rad), `qd` (rad/s) and `tau` (N·m, measured) are indexed by robot
     /// joint index; `dt_s` is the time since the previous tick; `plan` is the newest MPC plan
     /// (used with `kind = "mpc"`); `out[i]` receives joint `i`'s command (entries beyond the

@@ -108,6 +108,13 @@ pub struct BalanceParams {
     /// m. Default `[0, 0]`.
     #[serde(deserialize_with = "keel_robot::exact_array")]
     pub rest_offset_m: [f64; 2],
+    /// The controller starts balancing (at start-up, and afresh after a hal came back) only a
+    /// robot whose CoM leans less than this over its support, degrees from the vertical through
+    /// the centre of the ankles in contact; otherwise it reports `Fault` (`NotStanding`),
+    /// commands nothing, and waits until the robot stands. (Read by the loop.) Default 10: a
+    /// standing robot leans about 0°, the simulated plant declares a fall at 30°. Once it
+    /// balances there is no lean check: recoveries from pushes pass through leans above 25°.
+    pub start_lean_deg: f64,
     /// Stance PD gains.
     pub stance_gains: StanceGains,
     /// Real-time settings of the tick thread (applied by the loop, not by this library).
@@ -144,6 +151,7 @@ impl Default for BalanceParams {
             velocity_source: VelocitySource::Filter,
             cop_margin_m: 0.01,
             rest_offset_m: [0.0, 0.0],
+            start_lean_deg: 10.0,
             stance_gains: StanceGains::default(),
             realtime: RealtimeConfig {
                 fifo_priority: 75,
@@ -187,6 +195,7 @@ impl BalanceParams {
         f.positive("r_zmp", self.r_zmp)?;
         f.positive("velocity_cutoff_hz", self.velocity_cutoff_hz)?;
         f.non_negative("q_velocity", self.q_velocity)?;
+        f.between("start_lean_deg", self.start_lean_deg, 1.0, 45.0, "degrees")?;
         if f.non_negative("q_position", self.q_position)? == 0.0 {
             return Err(f.error(
                 "q_position",

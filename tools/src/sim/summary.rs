@@ -276,6 +276,9 @@ fn fault_reason(robot: &keel_robot::RobotConfig, code: u32, joint: u32) -> Optio
         Some(F::PostureUnreachable) => {
             format!("the {leg} leg cannot hold the pelvis upright over its foot")
         }
+        Some(F::NotStanding) => {
+            "the robot does not stand: its CoM leans beyond start_lean_deg over its support".into()
+        }
         None => format!("unknown fault code {code}"),
     })
 }

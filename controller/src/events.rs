@@ -80,6 +80,11 @@ impl ControllerWatch {
                 )
             }),
             ControllerMode::Fault => {
+                if was == ControllerMode::HalLost {
+                    self.log(Kind::HalBack, false, || {
+                        "a hal answers again, but the controller does not balance (below)".into()
+                    });
+                }
                 let (code, joint) = (now.fault, now.fault_joint);
                 self.log(Kind::Fault, true, || {
                     let code = FaultCode::from_u32(code).unwrap_or_default();
@@ -99,7 +104,7 @@ impl ControllerWatch {
             ControllerMode::Balancing | ControllerMode::Starting => {
                 if was == ControllerMode::HalLost {
                     self.log(Kind::HalBack, false, || {
-                        "a hal answers again: balancing afresh from its measured joints".into()
+                        "a hal answers again, but the controller does not balance (below)".into()
                     });
                 } else if was == ControllerMode::Fault {
                     self.log(Kind::FaultCleared, false, || "fault cleared: balancing".into());
@@ -143,9 +148,12 @@ impl Watch for ControllerWatch {
                 Some(Pop::Lost(_)) => continue,
                 _ => break,
             };
-            if let Some(prev) = self.last {
-                self.compare(&prev, &sample);
-            }
+            // (Before its first sample the loop was starting: a first sample in Fault is logged.)
+            let prev = self.last.unwrap_or(ControllerTelemetry {
+                mode: ControllerMode::Starting as u32,
+                ..Default::default()
+            });
+            self.compare(&prev, &sample);
             self.last = Some(sample);
         }
         if let Some(now) = self.last {

@@ -237,6 +237,8 @@ pub struct Tick {
     needs_rearm: bool,
     /// `[controller] start_lean_deg`.
     start_lean_deg: f64,
+    /// The last fresh state showed a robot that does not stand (not yet balancing).
+    not_standing: bool,
     /// Times a hal answered again after being lost.
     hal_returns: u64,
     period_s: f64,
@@ -319,6 +321,7 @@ impl Tick {
             hal_lost: false,
             needs_rearm: false,
             start_lean_deg: params.start_lean_deg,
+            not_standing: false,
             hal_returns: 0,
             period_s: 1.0 / params.rate_hz,
             last_state_seq: 0,
@@ -412,6 +415,7 @@ impl Tick {
             // A robot that does not stand (fallen while no controller ran, or while the hal
             // was gone) is not balanced as if it stood: nothing is commanded, so the hal's
             // watchdog damps it, and balance starts once it stands again.
+            self.not_standing = true;
             self.telemetry.mode = ControllerMode::Fault as u32;
             self.telemetry.fault = ipc_types::FaultCode::NotStanding as u32;
             self.telemetry.fault_joint = 0;
@@ -443,6 +447,7 @@ impl Tick {
             ) {
                 Ok(t) => {
                     self.started = true;
+                    self.not_standing = false;
                     t.write_to(&mut self.telemetry);
                     t.write_state(&mut self.state);
                     self.state.header = Header {
@@ -479,7 +484,9 @@ impl Tick {
             }
         } else if self.hal_lost {
             self.telemetry.mode = ControllerMode::HalLost as u32;
-        } else if self.started && self.ticks_since_state >= self.hal_lost_limit {
+        } else if (self.started || self.not_standing)
+            && self.ticks_since_state >= self.hal_lost_limit
+        {
             // The hal is gone. Stop commanding: a new hal must not find a held command of ours
             // as its first fresh one; and re-arm, so that balance starts afresh from the
             // joints a new hal measures, never from this hal's last state.
@@ -494,6 +501,9 @@ impl Tick {
                 self.telemetry.mode = ControllerMode::Holding as u32;
                 self.telemetry.stale_ticks += 1;
             }
+        } else if self.not_standing {
+            // Between states: still waiting for the robot to stand.
+            self.telemetry.mode = ControllerMode::Fault as u32;
         } else {
             self.telemetry.mode = ControllerMode::Starting as u32;
         }
@@ -517,6 +527,7 @@ impl Tick {
     pub fn rearm(&mut self) -> Result<(), crate::balance::BalanceError> {
         self.ctrl = BalanceController::new(&self.robot, &self.params)?;
         self.started = false;
+        self.not_standing = false;
         self.q = [0.0; MAX_JOINTS];
         self.qd = [0.0; MAX_JOINTS];
         self.tau = [0.0; MAX_JOINTS];
@@ -795,6 +806,35 @@ mod tests {
         let (_, mut t) = tick();
         assert!(!t.step(None));
         assert_eq!(mode(&mut t), ControllerMode::Starting);
+    }
+
+    #[test]
+    fn a_robot_that_does_not_stand_is_not_balanced_until_it_stands() {
+        let (r, mut t) = tick();
+        // Both ankles pitched 0.35 rad: the whole robot leans 20° over its ankles.
+        let lying = |seq| {
+            let mut s = standing(&r, seq);
+            for (i, j) in r.joints.iter().enumerate() {
+                if j.name.ends_with("ankle_pitch") {
+                    s.joints[i].position_rad += 0.35;
+                }
+            }
+            s
+        };
+        for seq in 1..=5 {
+            assert!(!t.step(Some(&lying(seq))), "commanded a robot lying down");
+            assert_eq!(mode(&mut t), ControllerMode::Fault);
+            assert_eq!(
+                t.telemetry_mut().fault,
+                ipc_types::FaultCode::NotStanding as u32
+            );
+        }
+        // Between states it still says so.
+        assert!(!t.step(None));
+        assert_eq!(mode(&mut t), ControllerMode::Fault);
+        // Stood up again: balanced.
+        assert!(t.step(Some(&standing(&r, 6))));
+        assert_eq!(mode(&mut t), ControllerMode::Balancing);
     }
 
     #[test]

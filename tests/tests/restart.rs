@@ -505,6 +505,29 @@ fn a_controller_restarted_on_a_fallen_robot_does_not_balance_it() {
         "the damped robot did not fall: nothing to judge\n{}",
         stack.logs()
     );
+    // The plant freezes its joints at the fall. Whether they show it depends on how it fell:
+    // leaning over its ankles (what the controller checks), or off its feet with the legs still
+    // in a standing pose, which joint encoders alone cannot tell.
+    std::thread::sleep(Duration::from_millis(100));
+    let last = rec.marks().last().unwrap().state;
+    let q: Vec<f64> = last.joints[..last.joint_count as usize]
+        .iter()
+        .map(|j| j.position_rad)
+        .collect();
+    let robot = keel_robot::RobotConfig::reference();
+    let params = keel_controller::balance::BalanceParams::from_robot(&robot).unwrap();
+    let lean = keel_controller::balance::BalanceController::new(&robot, &params)
+        .unwrap()
+        .lean_deg(&q);
+    eprintln!("the fallen robot leans {lean:.1}° to a fresh controller");
+    if lean <= params.start_lean_deg {
+        eprintln!(
+            "NOT JUDGED: the robot fell with its legs in a standing pose ({lean:.1}° ≤ \
+             start_lean_deg {}°)",
+            params.start_lean_deg
+        );
+        return;
+    }
     let restart_at = ipc_types::monotonic_ns();
     stack.start("keel-controller");
     std::thread::sleep(Duration::from_millis(2000));

@@ -306,8 +306,26 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
     // sample after the kill (its trip counter moved), that sample and each after it carry
     // `flag`, and the first that does not comes after the new process started: no command
     // passed in between.
+    // Returns the samples, and whether commands passed at the kill: a controller that
+    // commanded nothing then (it found the robot lying down: `NotStanding`) leaves no watchdog
+    // to trip; then every joint must have been damped from the kill until the new process.
     let gap_flagged = |file: &str, kill: &[f64], flag: &str| {
         let s = stat(&out.join(file));
+        let at_kill = s.iter().rev().find(|v| t(v) < kill[0]).cloned();
+        if at_kill
+            .as_ref()
+            .is_some_and(|v| flags(v).contains(&"damping"))
+        {
+            for v in s.iter().filter(|v| t(v) >= kill[0] && t(v) <= kill[1]) {
+                assert!(
+                    flags(v).contains(&"damping"),
+                    "{file}: not damping at {:.3} s, while no controller ran: {v}",
+                    t(v)
+                );
+            }
+            eprintln!("{file}: the hal damped already at the kill (no commands: {at_kill:?})");
+            return (s, false);
+        }
         let trips = |v: &Value| v["hal"]["watchdog_trips"].as_u64().unwrap_or(0);
         let before = s.iter().rev().find(|v| t(v) < kill[0]).map_or(0, trips);
         let tripped = s
@@ -340,7 +358,7 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
                 t(v) - kill[0]
             ))
         );
-        s
+        (s, true)
     };
     // The hal's watchdog trip that the kill caused (its number: the trip counter of the first
     // sample in the gap) is in the journal: on a line of its own, or counted in a later line's
@@ -366,13 +384,17 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
 
     // kill -9 of the controller, damping.
     let c9 = restarted("c9");
-    let s = gap_flagged("stat-c9.jsonl", &c9, "damping");
+    let (s, commanded) = gap_flagged("stat-c9.jsonl", &c9, "damping");
     logged(
         "c9",
         "keel-controller.service: Main process exited, code=killed, status=9/KILL",
         c9[1],
     );
-    trip_logged("c9", &s, &c9, "no fresh command, damping every joint");
+    if commanded {
+        trip_logged("c9", &s, &c9, "no fresh command, damping every joint");
+    } else {
+        not_judged.push("c9: no commands at the kill (the robot lay down), so no trip");
+    }
     let end = s.last().cloned().unwrap_or_default();
     if !stood_at(&s, c9[0]) {
         not_judged.push("c9: the robot had fallen before the kill");
@@ -383,13 +405,17 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
 
     // kill -STOP of the controller: systemd's watchdog, SIGABRT, a restart.
     let cs = restarted("cstop");
-    let s = gap_flagged("stat-cstop.jsonl", &cs, "damping");
+    let (s, commanded) = gap_flagged("stat-cstop.jsonl", &cs, "damping");
     assert_eq!(
         logged("cstop", "keel-controller.service: Watchdog timeout", cs[1]),
         1,
         "systemd's watchdog fired more than once ({o})"
     );
-    trip_logged("cstop", &s, &cs, "no fresh command, damping every joint");
+    if commanded {
+        trip_logged("cstop", &s, &cs, "no fresh command, damping every joint");
+    } else {
+        not_judged.push("cstop: no commands at the kill (the robot lay down), so no trip");
+    }
 
     // kill -9 of the hal.
     let h9 = restarted("h9");
@@ -415,14 +441,18 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
     // kill -9 of the controller, hold.
     let ch = restarted("ch");
     assert!(facts.get("hold_config").contains("\"hold\""), "{o}");
-    let s = gap_flagged("stat-ch.jsonl", &ch, "holding");
-    trip_logged(
-        "ch",
-        &s,
-        &ch,
-        "no fresh command, holding the last measured pose",
-    );
-    logged("ch", "commands arrive again", f64::INFINITY);
+    let (s, commanded) = gap_flagged("stat-ch.jsonl", &ch, "holding");
+    if commanded {
+        trip_logged(
+            "ch",
+            &s,
+            &ch,
+            "no fresh command, holding the last measured pose",
+        );
+        logged("ch", "commands arrive again", f64::INFINITY);
+    } else {
+        not_judged.push("ch: no commands at the kill (the robot lay down), so no hold");
+    }
     if !stood_at(&s, ch[0]) {
         not_judged.push("ch: the robot had fallen before the kill");
     } else {

@@ -397,10 +397,7 @@ impl<B: CanBus> Hal<B> {
             if !self.damping && self.missed >= self.watchdog_ticks {
                 self.damping = true;
                 self.counters.watchdog_trips += 1;
-                let mut pose = [0.0; MAX_JOINTS];
-                for (p, j) in pose.iter_mut().zip(&self.state.joints[..n]) {
-                    *p = j.position_rad;
-                }
+                let pose = self.measured_pose();
                 self.hold.start(&pose[..n]);
             }
         }
@@ -419,10 +416,7 @@ impl<B: CanBus> Hal<B> {
             self.hold_suspended = true;
         } else if self.hold_suspended {
             self.hold_suspended = false;
-            let mut pose = [0.0; MAX_JOINTS];
-            for (p, j) in pose.iter_mut().zip(&self.state.joints[..n]) {
-                *p = j.position_rad;
-            }
+            let pose = self.measured_pose();
             self.hold.rebase(&pose[..n]);
         }
         let holding = hold_running && !self.joint_lost;
@@ -498,6 +492,15 @@ impl<B: CanBus> Hal<B> {
         self.replied = [false; MAX_JOINTS];
         self.answered = [false; MAX_JOINTS];
         sent
+    }
+
+    /// Each joint's last measured position, rad (joint space; zeros beyond the joint count).
+    fn measured_pose(&self) -> [f64; MAX_JOINTS] {
+        let mut pose = [0.0; MAX_JOINTS];
+        for (p, j) in pose.iter_mut().zip(&self.state.joints[..self.map.len()]) {
+            *p = j.position_rad;
+        }
+        pose
     }
 
     /// Takes replies until every joint in `expected` has answered this cycle or the deadline

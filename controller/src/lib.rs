@@ -15,4 +15,5 @@ pub mod robust;
 pub mod run;
 pub mod stepping;
 pub mod support;
+pub mod vertical;
 pub mod walk;

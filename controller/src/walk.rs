@@ -37,6 +37,13 @@ pub struct Gait {
     pub double_support_ratio: f64,
     /// Apex of the swing sole, m.
     pub step_height_m: f64,
+    /// How far the CoM rises above its standing height at mid-stance, m: over each single
+    /// support the stance leg lifts it by `com_bob_m·sin²(π·u)` (`u` the fraction of the
+    /// single support; negative: it dips), level through double support
+    /// ([`crate::vertical::step_bob`]). At most 0.04 m either way: a straighter stance leg
+    /// reaches less far. Default 0 (a constant-height walk).
+    #[serde(default)]
+    pub com_bob_m: f64,
     /// Lateral distance of the ankles while walking straight, m.
     pub step_width_m: f64,
     /// Largest forward speed, m/s.
@@ -64,6 +71,9 @@ fn default_yaw_acceleration() -> f64 {
     1.0
 }
 
+/// Largest `com_bob_m` either way, m.
+pub const MAX_COM_BOB_M: f64 = 0.04;
+
 /// Most a gait may turn per step, rad.
 pub const MAX_TURN_PER_STEP_RAD: f64 = 0.6;
 
@@ -84,6 +94,7 @@ impl Gait {
             step_frequency_hz: hz,
             double_support_ratio: ds,
             step_height_m: height,
+            com_bob_m: 0.0,
             step_width_m: 0.2,
             max_forward_m_s: fwd,
             max_backward_m_s: back,
@@ -269,6 +280,7 @@ impl WalkParams {
                 "",
             )?;
             gf.within("step_height_m", g.step_height_m, 0.02, 0.15, "m")?;
+            gf.within("com_bob_m", g.com_bob_m, -MAX_COM_BOB_M, MAX_COM_BOB_M, "m")?;
             gf.within("step_width_m", g.step_width_m, min_width_m, 0.4, "m")?;
             gf.non_negative("max_forward_m_s", g.max_forward_m_s)?;
             gf.non_negative("max_backward_m_s", g.max_backward_m_s)?;
@@ -324,6 +336,8 @@ pub struct GaitNumbers {
     /// m.
     pub step_height_m: f64,
     /// m.
+    pub com_bob_m: f64,
+    /// m.
     pub step_width_m: f64,
     /// Limits: forward, backward, sideways (m/s), yaw rate (rad/s), acceleration (m/s²), yaw
     /// acceleration (rad/s²).
@@ -339,6 +353,7 @@ impl GaitNumbers {
             period_s: mix(self.period_s, other.period_s),
             double_support_ratio: mix(self.double_support_ratio, other.double_support_ratio),
             step_height_m: mix(self.step_height_m, other.step_height_m),
+            com_bob_m: mix(self.com_bob_m, other.com_bob_m),
             step_width_m: mix(self.step_width_m, other.step_width_m),
             limits: other.limits,
         }
@@ -370,6 +385,7 @@ impl GaitTable {
                 period_s: g.step_period_s(),
                 double_support_ratio: g.double_support_ratio,
                 step_height_m: g.step_height_m,
+                com_bob_m: g.com_bob_m,
                 step_width_m: g.step_width_m,
                 limits: [
                     g.max_forward_m_s,

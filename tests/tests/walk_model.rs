@@ -5,6 +5,7 @@
 use ipc_types::{Header, JointCommand, VelocityCommand, gait_name};
 use keel_controller::balance::{BalanceController, BalanceParams};
 use keel_controller::mpc::{Mpc, MpcPlan};
+use keel_controller::vertical::VerticalModel;
 use keel_controller::walk::WalkPlanner;
 use keel_plant::biped::{BipedModel, PlantParams};
 use keel_robot::RobotConfig;
@@ -27,6 +28,47 @@ struct Run {
     mpc: Option<Mpc>,
     plan: Option<MpcPlan>,
     knots: KnotCheck,
+    vertical: VerticalCheck,
+}
+
+/// How well the controller's CoP and its view of the vertical motion match the plant's truth,
+/// over the walking ticks. CoPs are compared relative to the CoM (the controller's odometry
+/// frame and the plant's world need not coincide).
+#[derive(Debug, Default)]
+struct VerticalCheck {
+    ticks: u32,
+    /// Σ|commanded CoP − CoP the plant produced|², m².
+    cop_err2: f64,
+    /// Σ|estimated ZMP − CoP the plant produced|², m².
+    zmp_err2: f64,
+    /// Σ(estimated z̈ − true z̈)², (m/s²)².
+    zdd_err2: f64,
+    /// Σ(true z̈)², (m/s²)².
+    zdd2: f64,
+    /// Σ(estimated height − true height)², m².
+    z_err2: f64,
+    /// Σ|observer force|², N² (no force acts on the plant).
+    force2: f64,
+    /// The same over single-support ticks at least 0.15 s after lift-off (away from the
+    /// odometry's touchdown and lift-off transients), and how many.
+    settled_force2: f64,
+    settled_ticks: u32,
+    /// When the current single support started, s.
+    lift_off_s: Option<f64>,
+    /// Highest and lowest true CoM height while walking, m.
+    z_range: Option<(f64, f64)>,
+}
+
+impl VerticalCheck {
+    fn rms(sum: f64, n: u32) -> f64 {
+        (sum / f64::from(n.max(1))).sqrt()
+    }
+    fn cop_rms_m(&self) -> f64 {
+        Self::rms(self.cop_err2, self.ticks)
+    }
+    fn zmp_rms_m(&self) -> f64 {
+        Self::rms(self.zmp_err2, self.ticks)
+    }
 }
 
 /// The walking MPC's plans checked knot by knot against the polygons they were given.
@@ -54,6 +96,11 @@ impl Run {
         let robot = RobotConfig::reference();
         let mut params = BalanceParams::from_robot(&robot).unwrap();
         params.walking.planner = planner;
+        Self::with_params(robot, params)
+    }
+
+    fn with_params(robot: RobotConfig, params: BalanceParams) -> Self {
+        let planner = params.walking.planner;
         let ctrl = BalanceController::new(&robot, &params).unwrap();
         let g = &robot.geometry;
         let mpc = (planner == WalkPlanner::Mpc).then(|| {
@@ -74,6 +121,7 @@ impl Run {
             mpc,
             plan: None,
             knots: KnotCheck::default(),
+            vertical: VerticalCheck::default(),
         }
     }
 
@@ -172,6 +220,35 @@ impl Run {
             self.plant.step(DT, [0.0; 2]).unwrap();
             let truth = self.plant.truth();
             assert!(!truth.fell, "fell at {} s: {truth:?}", truth.time_s);
+            if t.walk.walking {
+                // The CoP this tick's commands produced, and what the controller said of it.
+                let v = &mut self.vertical;
+                let rel = |p: [f64; 2], c: [f64; 2]| [p[0] - c[0], p[1] - c[1]];
+                let cop = rel(truth.cop_m, [truth.com_m[0], truth.com_m[1]]);
+                let err2 = |p: [f64; 2]| {
+                    let e = rel(p, t.com_m);
+                    (e[0] - cop[0]).powi(2) + (e[1] - cop[1]).powi(2)
+                };
+                v.ticks += 1;
+                v.cop_err2 += err2(t.zmp_desired_m);
+                v.zmp_err2 += err2(t.zmp_estimated_m);
+                v.zdd_err2 += (t.com_acc_z_m_s2 - truth.com_acc_z_m_s2).powi(2);
+                v.zdd2 += truth.com_acc_z_m_s2.powi(2);
+                v.z_err2 += (t.com_height_m - truth.com_m[2]).powi(2);
+                let f2 = t.observer_force_n[0].powi(2) + t.observer_force_n[1].powi(2);
+                v.force2 += f2;
+                if t.phase == keel_controller::balance::Phase::Step {
+                    let since = *v.lift_off_s.get_or_insert(truth.time_s);
+                    if truth.time_s - since > 0.15 {
+                        v.settled_force2 += f2;
+                        v.settled_ticks += 1;
+                    }
+                } else {
+                    v.lift_off_s = None;
+                }
+                let z = truth.com_m[2];
+                v.z_range = Some(v.z_range.map_or((z, z), |(lo, hi)| (lo.min(z), hi.max(z))));
+            }
         }
     }
 }
@@ -269,4 +346,66 @@ fn the_walking_mpc_keeps_every_planned_zmp_inside_its_knots_polygon() {
     assert!(k.single_support_knots > k.knots / 4, "{k:?}");
     assert!(k.tracked_ticks > 7000, "{k:?}");
     assert!(k.worst_outside_m <= 1e-6, "{k:?}");
+}
+
+/// A walk whose CoM rises `bob_m` at every mid-stance, 1 s standing then 8 s at 0.3 m/s, with
+/// the controller modelling the vertical motion as `model`.
+fn bobbing_walk(bob_m: f64, model: VerticalModel) -> Run {
+    let robot = RobotConfig::reference();
+    let mut params = BalanceParams::from_robot(&robot).unwrap();
+    for g in &mut params.walking.gaits {
+        g.com_bob_m = bob_m;
+    }
+    params.vertical_model = model;
+    let mut r = Run::with_params(robot, params);
+    let (steady, _) = r.walk_8_s();
+    let v = &r.vertical;
+    eprintln!(
+        "bob {bob_m} m, {model:?}: {steady:.3} m/s, CoP error {:.2} mm, ZMP estimate error {:.2} mm, \
+         z error {:.2} mm, z̈ error {:.3} of {:.3} m/s² rms, true height {:?}, least margin {:.4} m, phantom force {:.2} N rms, settled {:.2} N rms",
+        v.cop_rms_m() * 1e3,
+        v.zmp_rms_m() * 1e3,
+        VerticalCheck::rms(v.z_err2, v.ticks) * 1e3,
+        VerticalCheck::rms(v.zdd_err2, v.ticks),
+        VerticalCheck::rms(v.zdd2, v.ticks),
+        v.z_range,
+        r.min_margin_walking,
+        VerticalCheck::rms(v.force2, v.ticks),
+        VerticalCheck::rms(v.settled_force2, v.settled_ticks),
+    );
+    r
+}
+
+/// The walking CoM rising 3 cm at every mid-stance (the plant integrates the variable-height
+/// pendulum, `ω² = (g + z̈)/z`, and its feet carry `m(g + z̈)`). No force acts on the plant, so
+/// whatever force the disturbance observer reports is the controller's model error. Away from
+/// the contact changes (whose odometry transients dominate the total, the same with or without
+/// the bob), the constant-height controller sees a phantom force of the vertical motion that
+/// the measured model largely removes: measured 5.63 N rms (constant) against 2.32 N (measured,
+/// `height_filter_hz = 8`) and 1.39 N on a level walk.
+#[test]
+fn a_walk_whose_com_rises_and_falls_is_tracked_better_by_the_measured_vertical_model() {
+    let measured = bobbing_walk(0.03, VerticalModel::Measured);
+    let constant = bobbing_walk(0.03, VerticalModel::Constant);
+    let flat = bobbing_walk(0.0, VerticalModel::Measured);
+    let settled = |r: &Run| VerticalCheck::rms(r.vertical.settled_force2, r.vertical.settled_ticks);
+    let (lo, hi) = measured.vertical.z_range.unwrap();
+    assert!(hi - lo > 0.025, "the CoM did not rise: {lo}..{hi} m");
+    let (lo, hi) = flat.vertical.z_range.unwrap();
+    assert!(hi - lo < 0.002, "the level walk bobbed: {lo}..{hi} m");
+    let z_rms = VerticalCheck::rms(measured.vertical.z_err2, measured.vertical.ticks);
+    assert!(z_rms < 5e-4, "height estimate off by {z_rms} m rms");
+    assert!(
+        settled(&constant) > 2.0 * settled(&measured),
+        "constant {} N, measured {} N",
+        settled(&constant),
+        settled(&measured)
+    );
+    assert!(settled(&measured) < 2.0 * settled(&flat));
+    for r in [&measured, &constant] {
+        assert!(
+            r.min_margin_walking > 0.0,
+            "the ZMP left the support polygon"
+        );
+    }
 }

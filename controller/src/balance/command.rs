@@ -184,6 +184,7 @@ mod tests {
         CopCommand {
             rest_m: [0.0; 2],
             p_des_m: [0.0; 2],
+            cop_m: [0.0; 2],
             delta_m,
             loads_n,
             saturated: false,

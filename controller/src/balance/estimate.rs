@@ -23,6 +23,9 @@ pub struct Kinematics {
     pub knee_axis: [Vector3<f64>; 2],
     /// Sole point relative to the CoM, world axes, m.
     pub sole: [Vector3<f64>; 2],
+    /// Height of the CoM above each sole, along the foot's own normal, m: for a foot flat on
+    /// the ground, the CoM's height above it, whatever the other foot does (no levelling).
+    pub height_over_sole_m: [f64; 2],
     /// Foot heading in the world, rad.
     pub yaw: [f64; 2],
     /// Pelvis → world axes: the heading's turn after the levelling, `Rz(ψ̂)·tilt`.
@@ -158,6 +161,7 @@ pub fn world_kinematics(
         knee: poses.map(|p| level * p.knee_m),
         knee_axis,
         sole: poses.map(|p| level * p.sole_m),
+        height_over_sole_m: poses.map(|p| -(p.foot_rotation.transpose() * p.sole_m).z),
         yaw: yaw_rel.map(|y| y + heading),
         level,
         tilt,
@@ -219,10 +223,17 @@ impl BalanceController {
             VelocitySource::JointVelocities => self.jacobian_velocity(q, qd, contact)?,
         };
         let zmp = self.estimated_zmp(q, tau, kin, com, contact);
+        // The nominal LIPM's view of the measured CoP (`crate::vertical`).
+        let k = self.omega_ratio();
+        let virtual_zmp = if k == 1.0 {
+            zmp.0
+        } else {
+            [0, 1].map(|i| com[i] - k * (com[i] - zmp.0[i]))
+        };
         let m = &self.model;
         let (v, force) = if m.params.observer.enabled {
             if self.observer_primed {
-                let e = self.observer.update(com, zmp.0);
+                let e = self.observer.update(com, virtual_zmp);
                 let v = match source {
                     VelocitySource::Filter => e.com_vel_m_s,
                     VelocitySource::JointVelocities => v_meas,
@@ -241,7 +252,7 @@ impl BalanceController {
         Ok(Estimate {
             com_m: com,
             com_vel_m_s: v,
-            com_acc_m_s2: [0, 1].map(|i| w * w * (com[i] - zmp.0[i]) + force[i] / m.mass_kg),
+            com_acc_m_s2: [0, 1].map(|i| w * w * (com[i] - virtual_zmp[i]) + force[i] / m.mass_kg),
             zmp_m: zmp.0,
             force_n: force,
             force_shift_m: [0, 1].map(|i| force[i] / (m.mass_kg * w * w)),
@@ -251,7 +262,8 @@ impl BalanceController {
     }
 
     /// The ZMP the measured ankle torques produce with the loads the last command shared out
-    /// (before any, the struts' split by the CoM's projection), and the left share it assumed.
+    /// (before any, the struts' split by the CoM's projection) of this tick's normal load
+    /// `m(g + z̈)`, and the left share it assumed.
     fn estimated_zmp(
         &self,
         q: &[f64],
@@ -277,7 +289,8 @@ impl BalanceController {
             ([true, false], _) => 1.0,
             _ => 0.0,
         };
-        let loads = [share * m.weight_n, (1.0 - share) * m.weight_n];
+        let total = self.support_n();
+        let loads = [share * total, (1.0 - share) * total];
         let mut zmp = [0.0; 2];
         for leg in Leg::BOTH {
             let i = leg as usize;
@@ -285,10 +298,10 @@ impl BalanceController {
                 continue;
             }
             let w = offsets[i];
-            zmp[0] += (loads[i] * feet_w[i][0] + w.x) / m.weight_n;
-            zmp[1] += (loads[i] * feet_w[i][1] + w.y) / m.weight_n;
+            zmp[0] += (loads[i] * feet_w[i][0] + w.x) / total;
+            zmp[1] += (loads[i] * feet_w[i][1] + w.y) / total;
         }
-        (zmp, loads[0] / m.weight_n)
+        (zmp, share)
     }
 
     /// CoM velocity from the joint velocities: the directional derivative of the odometry CoM

@@ -18,8 +18,11 @@ use crate::walk::WalkPlanner;
 pub struct CopCommand {
     /// The point balance returns the CoM to (world), m.
     pub rest_m: [f64; 2],
-    /// Desired total CoP after clamping, world, m.
+    /// Desired total CoP after clamping, as the nominal LIPM sees it (the virtual ZMP of
+    /// `crate::vertical`; the real CoP with `vertical_model = "constant"`), world, m.
     pub p_des_m: [f64; 2],
+    /// The CoP the ankles are asked for, after clamping, world, m.
+    pub cop_m: [f64; 2],
     /// Offset of each stance foot's CoP from its ankle's projection, world axes, m (the same
     /// for both feet in double support).
     pub delta_m: [f64; 2],
@@ -55,12 +58,17 @@ impl Model {
         [0, 1].map(|i| p_ref[i] - kc * e[i] - kv * ed[i] + smc[i])
     }
 
-    /// How two feet share the weight for a desired CoP `p`: the point on the ankle segment the
-    /// share puts the CoP at, and each foot's load, N. allocates: no.
-    fn share_weight(&self, p: [f64; 2], feet_w: &[[f64; 2]; 2]) -> ([f64; 2], [f64; 2]) {
+    /// How two feet share the normal load `total_n` (N) for a desired CoP `p`: the point on
+    /// the ankle segment the share puts the CoP at, and each foot's load, N. allocates: no.
+    fn share_weight(
+        &self,
+        p: [f64; 2],
+        feet_w: &[[f64; 2]; 2],
+        total_n: f64,
+    ) -> ([f64; 2], [f64; 2]) {
         let t = load_split(p, feet_w[0], feet_w[1]);
         let split = [0, 1].map(|i| t * feet_w[0][i] + (1.0 - t) * feet_w[1][i]);
-        (split, [t * self.weight_n, (1.0 - t) * self.weight_n])
+        (split, [t * total_n, (1.0 - t) * total_n])
     }
 }
 
@@ -87,6 +95,17 @@ impl BalanceController {
         let (c, v, fs) = (est.com_m, est.com_vel_m_s, est.force_shift_m);
         let feet_w = &self.feet_w;
         let now = self.time_s;
+        // The law works in the nominal LIPM; the ankles make the real CoP under the real load
+        // (`crate::vertical`): p = c − (c − p̃)/κ.
+        let (k, total_n) = (self.omega_ratio(), self.support_n());
+        // (κ = 1 exactly, standing: no arithmetic, so no rounding.)
+        let real = |p: [f64; 2]| {
+            if k == 1.0 {
+                p
+            } else {
+                [0, 1].map(|i| c[i] - (c[i] - p[i]) / k)
+            }
+        };
         let mut used_plan = false;
         let mut plan_fallback = false;
         // A walking planner's CoM (preview or the walking MPC), tracked by the LQR.
@@ -119,9 +138,10 @@ impl BalanceController {
                 // The CoP glides from where the single support left it to the landed ankle.
                 let to = feet_w[stance as usize];
                 let s = ((now - started_s) / duration_s).clamp(0.0, 1.0);
-                let p =
-                    planned.unwrap_or_else(|| [0, 1].map(|i| from_m[i] + (to[i] - from_m[i]) * s));
-                let (split, loads) = m.share_weight(p, feet_w);
+                let p = real(
+                    planned.unwrap_or_else(|| [0, 1].map(|i| from_m[i] + (to[i] - from_m[i]) * s)),
+                );
+                let (split, loads) = m.share_weight(p, feet_w, total_n);
                 (to, p, split, m.reach, loads)
             }
             Support::Double | Support::Shift { .. } => {
@@ -156,8 +176,8 @@ impl BalanceController {
                         None => plan_fallback = true,
                     }
                 }
-                let p = m.balance_zmp(c, v, c_ref, v_ref, p_ref);
-                let (split, loads) = m.share_weight(p, feet_w);
+                let p = real(m.balance_zmp(c, v, c_ref, v_ref, p_ref));
+                let (split, loads) = m.share_weight(p, feet_w, total_n);
                 (rest, p, split, m.reach, loads)
             }
             Support::Swing(s) => {
@@ -192,8 +212,8 @@ impl BalanceController {
                     est.capture_point_m
                 };
                 let mut loads = [0.0; 2];
-                loads[st] = m.weight_n;
-                (a, p, a, m.sole_reach(st), loads)
+                loads[st] = total_n;
+                (a, real(p), a, m.sole_reach(st), loads)
             }
         };
         let raw = [p_target[0] - split[0], p_target[1] - split[1]];
@@ -205,9 +225,15 @@ impl BalanceController {
             ],
             reach_yaw,
         );
+        let cop = [split[0] + delta[0], split[1] + delta[1]];
         CopCommand {
             rest_m: rest,
-            p_des_m: [split[0] + delta[0], split[1] + delta[1]],
+            p_des_m: if k == 1.0 {
+                cop
+            } else {
+                [0, 1].map(|i| c[i] - k * (c[i] - cop[i]))
+            },
+            cop_m: cop,
             delta_m: delta,
             loads_n: loads,
             saturated: (delta[0] - raw[0]).abs() > 1e-12 || (delta[1] - raw[1]).abs() > 1e-12,
@@ -222,6 +248,7 @@ mod tests {
     use super::super::tests::reference_controller;
     use super::*;
     use crate::balance::BalanceParams;
+    use crate::vertical::{Vertical, VerticalModel};
 
     fn standing() -> (BalanceController, Estimate) {
         let (_, mut ctrl, plant) = reference_controller(&BalanceParams::default());
@@ -268,6 +295,42 @@ mod tests {
             (c.p_des_m[0] - (c.rest_m[0] - k * 0.01)).abs() < 1e-12,
             "{c:?}"
         );
+    }
+
+    #[test]
+    fn walking_the_cop_and_the_loads_follow_the_measured_vertical_motion_standing_they_do_not() {
+        let (mut ctrl, mut est) = standing();
+        est.com_m[0] += 0.01;
+        let nominal = ctrl.cop_command(Support::Double, &est, None);
+        // The CoM 2 cm high and accelerating up at 2 m/s²: κ = (g + 2)·h₀/(g·z).
+        ctrl.vertical = Vertical {
+            z_m: 0.82,
+            zd_m_s: 0.0,
+            zdd_m_s2: 2.0,
+        };
+        let standing = ctrl.cop_command(Support::Double, &est, None);
+        assert_eq!(
+            standing, nominal,
+            "standing is the constant-height controller"
+        );
+        ctrl.walk.active = true;
+        let walking = ctrl.cop_command(Support::Double, &est, None);
+        let g = 9.81;
+        let k = (g + 2.0) * 0.8 / (g * 0.82);
+        let c = est.com_m[0];
+        // The law's (virtual) CoP is the same; the real one is nearer the CoM by 1/κ.
+        assert!(
+            (walking.p_des_m[0] - nominal.p_des_m[0]).abs() < 1e-12,
+            "{walking:?}"
+        );
+        assert!((walking.cop_m[0] - (c - (c - nominal.p_des_m[0]) / k)).abs() < 1e-12);
+        let total = walking.loads_n[0] + walking.loads_n[1];
+        assert!(
+            (total - ctrl.model.mass_kg * (g + 2.0)).abs() < 1e-9,
+            "{total} N"
+        );
+        ctrl.model.params.vertical_model = VerticalModel::Constant;
+        assert_eq!(ctrl.cop_command(Support::Double, &est, None), nominal);
     }
 
     #[test]

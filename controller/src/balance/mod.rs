@@ -65,6 +65,7 @@ use crate::mpc::{MpcInput, MpcPlan, MpcStep, halfplanes_of};
 use crate::observer::DisturbanceObserver;
 use crate::robust::SlidingMode;
 use crate::support::{ConvexPolygon, FootPlacement};
+use crate::vertical::{HeightFilter, Vertical, VerticalModel, step_bob};
 use estimate::Estimate;
 use ipc_types::{JointCommand, JointStateSample, MAX_JOINTS};
 use keel_robot::{ConfigError, JointKind, Leg, RobotConfig};
@@ -174,6 +175,7 @@ struct Model {
     omega_per_s: f64,
     mass_kg: f64,
     weight_n: f64,
+    gravity_m_s2: f64,
     com_height_m: f64,
     sole_bounds: [[f64; 4]; 2],
     /// Reachable CoP offset from the load-split point, `[x_min, x_max, y_min, y_max]`, m.
@@ -264,6 +266,10 @@ pub struct BalanceController {
     command_rate_rad_s: f64,
     /// The preview planner (with `walking.planner = "preview"`).
     preview: Option<plan::PreviewPlanner>,
+    /// The height filter and the foot its samples are measured over.
+    height_filter: HeightFilter,
+    /// This tick's estimate of the CoM's vertical motion.
+    vertical: Vertical,
 }
 
 /// What the last tick estimated, for the MPC problem.
@@ -338,6 +344,7 @@ impl BalanceController {
                 omega_per_s: lipm.omega_per_s,
                 mass_kg: g.mass_kg,
                 weight_n: g.mass_kg * g.gravity_m_s2,
+                gravity_m_s2: g.gravity_m_s2,
                 com_height_m: g.com_height_m,
                 sole_bounds,
                 reach,
@@ -371,6 +378,8 @@ impl BalanceController {
             rate_bound: command::RateBound::default(),
             command_rate_rad_s: 0.0,
             preview,
+            height_filter: HeightFilter::new(params.height_filter_hz),
+            vertical: Vertical::at_rest(g.com_height_m),
         })
     }
 
@@ -459,6 +468,7 @@ impl BalanceController {
         self.observer_primed = false;
         self.commanded_share = None;
         self.rate_bound.reset();
+        self.height_filter.reset();
     }
 
     /// One control tick from a hal sample: copies positions, velocities and torques out of it
@@ -541,6 +551,7 @@ impl BalanceController {
                 heading_rad: heading_ref,
                 walking: self.walk.active
                     || matches!(self.support, Support::Shift { walk: true, .. }),
+                height_m: self.height_target(self.time_s + dt_s).z_m,
             },
             com,
             contact,
@@ -559,6 +570,7 @@ impl BalanceController {
         self.time_s += dt_s;
         self.advance_command(dt_s);
 
+        self.vertical = self.measure_height(&kin, contact, dt_s);
         let est = self.estimate(q, qd, tau, &kin, com, contact, dt_s)?;
         let support = self.advance_support(&est, &kin, q);
         self.advance_planner(&support, &est);
@@ -566,7 +578,7 @@ impl BalanceController {
         self.last_p_des = cop.p_des_m;
         // (With the contact this tick started with: the share the next ZMP estimate assumes.)
         self.commanded_share =
-            (contact == [true, true]).then_some(cop.loads_n[0] / self.model.weight_n);
+            (contact == [true, true]).then_some(cop.loads_n[0] / self.support_n());
         let (support, swing_angles) = self.plan_swing(support, &est, &cop, &kin);
         // A foot that landed this tick had no stance posture yet (it was in the air when the
         // postures were solved): it holds the angles it landed with until the next tick.
@@ -670,6 +682,79 @@ impl BalanceController {
         }
     }
 
+    /// The CoM height the stance legs hold at controller time `now_s`: the nominal one, plus a
+    /// walking step's rise over its single support ([`crate::vertical::step_bob`]), with its
+    /// rates. allocates: no.
+    fn height_target(&self, now_s: f64) -> Vertical {
+        let h0 = self.model.com_height_m;
+        match self.support {
+            Support::Swing(s) if s.walk => {
+                let b = step_bob(s.bob_m, now_s - s.started_s, s.duration_s);
+                Vertical {
+                    z_m: h0 + b.z_m,
+                    ..b
+                }
+            }
+            _ => Vertical::at_rest(h0),
+        }
+    }
+
+    /// The CoM's height and its rates: the commanded height ([`Self::height_target`]) plus the
+    /// filtered deviation of the measurement from it. The measurement is the height over the
+    /// soles of the feet in `contact` along each foot's own normal, the larger of two (a foot
+    /// already unloaded, before the controller knows, reads low), its deviation held within
+    /// `MAX_HEIGHT_DEVIATION_M`. allocates: no.
+    fn measure_height(
+        &mut self,
+        kin: &estimate::Kinematics,
+        contact: [bool; 2],
+        dt_s: f64,
+    ) -> Vertical {
+        let h = kin.height_over_sole_m;
+        let z = match contact {
+            [true, true] => h[0].max(h[1]),
+            [false, true] => h[1],
+            _ => h[0],
+        };
+        // The filter observes the deviation from the height the legs were commanded to, whose
+        // rates are known exactly: only the deviation (the legs' lag behind their commands)
+        // carries the filter's lag.
+        let r = self.height_target(self.time_s);
+        let dev = (z - r.z_m).clamp(-MAX_HEIGHT_DEVIATION_M, MAX_HEIGHT_DEVIATION_M);
+        let d = self.height_filter.update(dev, dt_s);
+        Vertical {
+            z_m: r.z_m + d.z_m,
+            zd_m_s: r.zd_m_s + d.zd_m_s,
+            zdd_m_s2: r.zdd_m_s2 + d.zdd_m_s2,
+        }
+    }
+
+    /// `κ = ω²/ω₀²` of this tick's vertical motion while walking (1 standing, and with
+    /// `vertical_model = "constant"`). Standing, the legs hold a constant height and what the
+    /// joints say of its changes is mostly contact transients (after a push, a foot the plant
+    /// has unloaded before the controller knows): on the push sweep the measured model lost a
+    /// bisection step sideways (41.85 → 40.87 N·s at 90°), so it is applied while walking only.
+    /// allocates: no.
+    fn omega_ratio(&self) -> f64 {
+        match self.model.params.vertical_model {
+            VerticalModel::Measured if self.walk.active => self
+                .vertical
+                .omega_ratio(self.model.gravity_m_s2, self.model.com_height_m),
+            _ => 1.0,
+        }
+    }
+
+    /// The normal load the feet carry this tick, `m(g + z̈)` while walking (`mg` standing, and
+    /// with `vertical_model = "constant"`), N. allocates: no.
+    fn support_n(&self) -> f64 {
+        match self.model.params.vertical_model {
+            VerticalModel::Measured if self.walk.active => {
+                self.model.mass_kg * self.vertical.support_m_s2(self.model.gravity_m_s2)
+            }
+            _ => self.model.weight_n,
+        }
+    }
+
     /// The telemetry of a tick. allocates: no.
     fn telemetry(
         &self,
@@ -682,13 +767,14 @@ impl BalanceController {
         BalanceTelemetry {
             com_m: est.com_m,
             com_vel_m_s: est.com_vel_m_s,
-            com_height_m: -(kin.sole[0].z + kin.sole[1].z) / 2.0,
-            zmp_desired_m: cop.p_des_m,
+            com_height_m: self.vertical.z_m,
+            com_acc_z_m_s2: self.vertical.zdd_m_s2,
+            zmp_desired_m: cop.cop_m,
             zmp_estimated_m: est.zmp_m,
             capture_point_m: est.capture_point_m,
             zmp_margin_m: poly_now.signed_distance(est.zmp_m),
             capture_point_margin_m: poly_now.signed_distance(est.capture_point_m),
-            load_left: cop.loads_n[0] / m.weight_n,
+            load_left: cop.loads_n[0] / self.support_n(),
             cop_saturated: cop.saturated,
             rest_m: cop.rest_m,
             observer_force_n: est.force_n,
@@ -735,6 +821,10 @@ impl BalanceController {
 
 /// Time constant of the yaw-rate estimate's low-pass, s.
 const YAW_RATE_TAU_S: f64 = 0.05;
+/// The measured height's deviation from the commanded one is held within this, m: a foot the
+/// plant or the ground has already unloaded (the controller learns of it a few ticks later)
+/// reads a body centimetres off, which is not how far a stance leg lags its command.
+const MAX_HEIGHT_DEVIATION_M: f64 = 0.02;
 
 /// How far inside its yaw limits a stance hip keeps the heading reference, rad.
 const TURN_MARGIN_RAD: f64 = 0.1;

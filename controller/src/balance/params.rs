@@ -7,6 +7,7 @@ use crate::mpc::MpcParams;
 use crate::observer::ObserverParams;
 use crate::robust::RobustParams;
 use crate::stepping::SteppingParams;
+use crate::vertical::VerticalModel;
 use crate::walk::WalkParams;
 use keel_daemon::RealtimeConfig;
 use keel_robot::check::Fields;
@@ -101,6 +102,16 @@ pub struct BalanceParams {
     pub velocity_cutoff_hz: f64,
     /// CoM velocity source. Default `filter`.
     pub velocity_source: VelocitySource,
+    /// How the CoM's vertical motion enters the horizontal model (`crate::vertical`):
+    /// `measured` (default) uses the height the stance legs measure and its filtered
+    /// acceleration; `constant` the nominal height and no vertical acceleration (the
+    /// constant-height LIPM, kept as a baseline).
+    pub vertical_model: VerticalModel,
+    /// Cutoff of the height filter, Hz. It filters the measured height's deviation from the
+    /// commanded one (whose rates are known), so its lag (about `3f/cutoff` rad at `f` Hz)
+    /// applies to the legs' lag behind their commands only. Default 8 (docs/walking.md, *CoM
+    /// height*: at 10 and 12 Hz two of the walking scenarios came to their limits).
+    pub height_filter_hz: f64,
     /// Distance the commanded per-foot CoP keeps from its sole's edges, m. Default 0.01 (a
     /// tenth of the reference sole's width; 2 cm cost the push sweep about 3 N·s sideways).
     pub cop_margin_m: f64,
@@ -149,6 +160,8 @@ impl Default for BalanceParams {
             hal_lost_ticks: 50,
             velocity_cutoff_hz: 15.0,
             velocity_source: VelocitySource::Filter,
+            vertical_model: VerticalModel::Measured,
+            height_filter_hz: 8.0,
             cop_margin_m: 0.01,
             rest_offset_m: [0.0, 0.0],
             start_lean_deg: 10.0,
@@ -213,6 +226,15 @@ impl BalanceParams {
                 "must be greater than stale_ticks: a hal is lost only after it went stale",
             ));
         }
+        // The height filter's Euler steps stay accurate with its pole well inside the rate.
+        let height_max = self.rate_hz / 20.0;
+        f.within(
+            "height_filter_hz",
+            self.height_filter_hz,
+            1.0,
+            height_max,
+            "Hz",
+        )?;
         let nyquist = self.rate_hz / 2.0;
         if self.velocity_cutoff_hz >= nyquist {
             return Err(f.error(
@@ -261,6 +283,7 @@ impl BalanceParams {
         self.mpc.validate(&f.sub("mpc"))?;
         self.walking
             .validate(&f.sub("walking"), self.stepping.min_foot_separation_m)?;
+        self.validate_bob(robot, &f.sub("walking"))?;
         if let Some(l) = &self.foot_lift {
             let lift = f.sub("foot_lift");
             lift.non_negative("at_s", l.at_s)?;
@@ -278,6 +301,29 @@ impl BalanceParams {
             lift.between("height_m", l.height_m, 0.01, 0.3, "m")?;
         }
         self.validate_stance_gains(robot, &f.sub("stance_gains"))
+    }
+
+    /// Every gait's highest CoM within the stance leg's reach, with the knee bent by at least
+    /// `MIN_KNEE_BEND_RAD` (a straight knee is the IK's singularity).
+    fn validate_bob(&self, robot: &RobotConfig, f: &Fields) -> Result<(), ConfigError> {
+        const MIN_KNEE_BEND_RAD: f64 = 0.35;
+        let g = &robot.geometry;
+        let (l1, l2) = (g.thigh_length_m, g.shank_length_m);
+        let reach = (l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * MIN_KNEE_BEND_RAD.cos()).sqrt();
+        let drop = g.com_height_m - g.com_above_hip_m - g.ankle_height_m;
+        for (i, gait) in self.walking.gaits.iter().enumerate() {
+            if drop + gait.com_bob_m > reach {
+                return Err(f.sub(&format!("gait[{i}]")).error(
+                    "com_bob_m",
+                    format!(
+                        "{} m lifts the hip {:.3} m above the ankle: more than the leg reaches with the knee bent {MIN_KNEE_BEND_RAD} rad ({reach:.3} m)",
+                        gait.com_bob_m,
+                        drop + gait.com_bob_m
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Stance gains within each joint's motor ranges.

@@ -42,6 +42,8 @@ pub struct Swing {
     pub duration_s: f64,
     /// Apex height of the sole, m.
     pub height_m: f64,
+    /// Walking: how far the stance leg lifts the CoM at mid-stance, m (0 for other steps).
+    pub bob_m: f64,
     /// Where the ankle started, world, m.
     pub from_m: [f64; 2],
     /// Where the ankle goes, world, m.
@@ -249,6 +251,7 @@ impl BalanceController {
             started_s: now,
             duration_s,
             height_m,
+            bob_m: 0.0,
             from_m: self.feet_w[leg as usize],
             to_m: self.feet_w[leg as usize],
             last_q: self.model.estimator.leg_angles(q, leg),

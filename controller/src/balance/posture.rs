@@ -29,6 +29,9 @@ pub struct Pose<'a> {
     /// Walking: every stance leg holds the current CoM's posture (the CoM passes through
     /// double support; the rest point between the feet is not where it is going).
     pub walking: bool,
+    /// The CoM height above the ground the stance legs hold, m (the nominal height, plus a
+    /// walking step's rise).
+    pub height_m: f64,
 }
 
 /// Joint targets of each stance leg, chain order (zeros for a leg in the air). allocates: no.
@@ -45,9 +48,10 @@ pub fn stance_targets(
         feet_yaw_w,
         heading_rad,
         walking,
+        height_m,
     } = *pose;
     let rest_com_rel = |rest: [f64; 2], foot: [f64; 2]| {
-        Vector3::new(foot[0] - rest[0], foot[1] - rest[1], -m.com_height_m)
+        Vector3::new(foot[0] - rest[0], foot[1] - rest[1], -height_m)
     };
     // World → the pelvis frame of an upright pelvis at the reference heading (tilt as now).
     let to_pelvis = (rot_z(heading_rad) * kin.tilt).transpose();
@@ -92,6 +96,7 @@ mod tests {
             feet_yaw_w: yaw,
             heading_rad: 0.0,
             walking: false,
+            height_m: 0.8,
         }
     }
 

@@ -115,6 +115,7 @@ mod tests {
             started_s: ctrl.time_s,
             duration_s: 0.3,
             height_m: 0.04,
+            bob_m: 0.0,
             from_m: ctrl.feet_w[1],
             to_m: ctrl.feet_w[1],
             last_q: ctrl.model.estimator.leg_angles(&q, Leg::Right),

@@ -9,8 +9,10 @@ pub struct BalanceTelemetry {
     pub com_m: [f64; 2],
     /// CoM velocity, m/s.
     pub com_vel_m_s: [f64; 2],
-    /// CoM height above the soles, m.
+    /// CoM height above the soles, filtered (`crate::vertical::HeightFilter`), m.
     pub com_height_m: f64,
+    /// Its vertical acceleration estimate, m/s².
+    pub com_acc_z_m_s2: f64,
     /// Desired total ZMP/CoP after clamping, m.
     pub zmp_desired_m: [f64; 2],
     /// ZMP from the measured ankle torques, m.

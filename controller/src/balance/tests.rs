@@ -831,6 +831,11 @@ fn params_default_to_the_documented_values() {
     );
     assert_eq!(p.velocity_source, VelocitySource::Filter);
     assert_eq!(
+        (p.vertical_model, p.height_filter_hz),
+        (crate::vertical::VerticalModel::Measured, 8.0)
+    );
+    assert!(p.walking.gaits.iter().all(|g| g.com_bob_m == 0.0));
+    assert_eq!(
         (
             p.realtime.fifo_priority,
             p.realtime.lock_memory,
@@ -850,7 +855,7 @@ fn params_parse_every_field() {
         500.0,
         "[controller]\nrate_hz = 500.0\nq_position = 50.0\nq_velocity = 2.0\nr_zmp = 20.0\nstale_ticks = 5\n\
          velocity_cutoff_hz = 10.0\nvelocity_source = \"joint_velocities\"\ncop_margin_m = 0.01\n\
-         rest_offset_m = [0.02, -0.01]\n[controller.realtime]\nfifo_priority = 10\ncpu = 1\n[controller.stance_gains.knee]\nkp_nm_per_rad = 300.0\nkd_nm_s_per_rad = 2.0",
+         rest_offset_m = [0.02, -0.01]\nvertical_model = \"constant\"\nheight_filter_hz = 20.0\n[controller.realtime]\nfifo_priority = 10\ncpu = 1\n[controller.stance_gains.knee]\nkp_nm_per_rad = 300.0\nkd_nm_s_per_rad = 2.0",
     )
     .unwrap();
     assert_eq!(p.rate_hz, 500.0);
@@ -861,6 +866,10 @@ fn params_parse_every_field() {
     );
     assert_eq!(p.velocity_source, VelocitySource::JointVelocities);
     assert_eq!(p.rest_offset_m, [0.02, -0.01]);
+    assert_eq!(
+        (p.vertical_model, p.height_filter_hz),
+        (crate::vertical::VerticalModel::Constant, 20.0)
+    );
     assert_eq!(
         p.stance_gains.knee,
         PdGains {
@@ -956,6 +965,21 @@ fn params_errors_name_the_field() {
             "between the ankles",
         ),
         (
+            "[controller]\nvertical_model = \"guess\"",
+            "controller.vertical_model",
+            "",
+        ),
+        (
+            "[controller]\nheight_filter_hz = 100.0",
+            "controller.height_filter_hz",
+            "must lie in [1, 50]",
+        ),
+        (
+            "[controller]\n[[controller.walking.gait]]\nname = \"up\"\nstep_frequency_hz = 1.0\ndouble_support_ratio = 0.2\nstep_height_m = 0.05\nstep_width_m = 0.2\nmax_forward_m_s = 0.2\nmax_backward_m_s = 0.1\nmax_sideways_m_s = 0.0\nmax_acceleration_m_s2 = 0.5\ncom_bob_m = 0.06\n[controller.walking]\ndefault_gait = \"up\"",
+            "controller.walking.gait[0].com_bob_m",
+            "must lie in [-0.04, 0.04]",
+        ),
+        (
             "[controller]\nvelocity_source = \"guess\"",
             "controller.velocity_source",
             "",
@@ -987,6 +1011,21 @@ fn params_errors_name_the_field() {
         assert!(e.message.contains(message), "{section}: {e}");
         assert_eq!(e.origin, "test.toml");
     }
+}
+
+#[test]
+fn a_gait_bob_beyond_the_stance_legs_reach_is_an_error_naming_the_gait() {
+    // A CoM 4 cm higher leaves 1 cm of the reference leg's reach for the bob (knee bent
+    // 0.35 rad: √(2·0.34²·(1 + cos 0.35)) = 0.6696 m, hip 0.66 m above the ankle).
+    let mut robot = RobotConfig::reference();
+    robot.geometry.com_height_m = 0.84;
+    let mut p = BalanceParams::default();
+    p.walking.gaits[1].com_bob_m = 0.005;
+    p.validate(&robot).unwrap();
+    p.walking.gaits[1].com_bob_m = 0.02;
+    let e = p.validate(&robot).unwrap_err();
+    assert_eq!(e.field, "controller.walking.gait[1].com_bob_m", "{e}");
+    assert!(e.message.contains("0.670 m"), "{e}");
 }
 
 #[test]

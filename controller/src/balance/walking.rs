@@ -207,6 +207,7 @@ impl BalanceController {
             started_s: now,
             duration_s: g.single_s(),
             height_m: g.step_height_m,
+            bob_m: g.com_bob_m,
             from_m: self.feet_w[leg as usize],
             to_m: self.feet_w[leg as usize],
             last_q: self.model.estimator.leg_angles(q, leg),

@@ -125,7 +125,8 @@ pub struct WalkParams {
     /// Steps over which a gait change blends the step parameters. Default 3.
     pub transition_steps: u32,
     /// Below this speed (m/s) a zero command ends the walk at the next touchdown with the feet
-    /// side by side. Default 0.05.
+    /// side by side (faster, when the capture point lies at least 3 cm inside both feet's
+    /// polygon: the ankles can stop what is left). Default 0.05.
     pub stop_speed_m_s: f64,
     /// Gain of the single-support capture-point feedback, 1/s. Default 3.
     pub dcm_gain_per_s: f64,

@@ -378,16 +378,16 @@ fn bobbing_walk(bob_m: f64, model: VerticalModel) -> Run {
 
 /// The walking CoM rising 3 cm at every mid-stance (the plant integrates the variable-height
 /// pendulum, `ω² = (g + z̈)/z`, and its feet carry `m(g + z̈)`). No force acts on the plant, so
-/// whatever force the disturbance observer reports is the controller's model error. Away from
-/// the contact changes (whose odometry transients dominate the total, the same with or without
-/// the bob), the constant-height controller sees a phantom force of the vertical motion that
-/// the measured model largely removes: measured 5.63 N rms (constant) against 2.32 N (measured,
-/// `height_filter_hz = 8`) and 1.39 N on a level walk.
+/// whatever force the disturbance observer reports is the controller's model error: measured
+/// 5.71 N rms over the walking ticks with the constant-height model, 3.09 N with the measured
+/// one (5.28 and 1.53 N over single support away from the contact changes), 0.36 N on a level
+/// walk (35–39 N before the odometry measured double support from the anchor foot).
 #[test]
 fn a_walk_whose_com_rises_and_falls_is_tracked_better_by_the_measured_vertical_model() {
     let measured = bobbing_walk(0.03, VerticalModel::Measured);
     let constant = bobbing_walk(0.03, VerticalModel::Constant);
     let flat = bobbing_walk(0.0, VerticalModel::Measured);
+    let total = |r: &Run| VerticalCheck::rms(r.vertical.force2, r.vertical.ticks);
     let settled = |r: &Run| VerticalCheck::rms(r.vertical.settled_force2, r.vertical.settled_ticks);
     let (lo, hi) = measured.vertical.z_range.unwrap();
     assert!(hi - lo > 0.025, "the CoM did not rise: {lo}..{hi} m");
@@ -395,13 +395,15 @@ fn a_walk_whose_com_rises_and_falls_is_tracked_better_by_the_measured_vertical_m
     assert!(hi - lo < 0.002, "the level walk bobbed: {lo}..{hi} m");
     let z_rms = VerticalCheck::rms(measured.vertical.z_err2, measured.vertical.ticks);
     assert!(z_rms < 5e-4, "height estimate off by {z_rms} m rms");
+    assert!(total(&flat) < 1.0, "a level walk shows {} N", total(&flat));
     assert!(
-        settled(&constant) > 2.0 * settled(&measured),
-        "constant {} N, measured {} N",
+        total(&constant) > 1.5 * total(&measured) && settled(&constant) > 2.5 * settled(&measured),
+        "constant {} N ({} settled), measured {} N ({} settled)",
+        total(&constant),
         settled(&constant),
+        total(&measured),
         settled(&measured)
     );
-    assert!(settled(&measured) < 2.0 * settled(&flat));
     for r in [&measured, &constant] {
         assert!(
             r.min_margin_walking > 0.0,

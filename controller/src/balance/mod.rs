@@ -266,7 +266,10 @@ pub struct BalanceController {
     command_rate_rad_s: f64,
     /// The preview planner (with `walking.planner = "preview"`).
     preview: Option<plan::PreviewPlanner>,
-    /// The height filter and the foot its samples are measured over.
+    /// The foot the CoM is measured from in the first `ANCHOR_SETTLE_S` of a double support
+    /// that a walking touchdown began, and when that touchdown was, s.
+    anchor: Option<(Leg, f64)>,
+    /// The height filter.
     height_filter: HeightFilter,
     /// This tick's estimate of the CoM's vertical motion.
     vertical: Vertical,
@@ -378,6 +381,7 @@ impl BalanceController {
             rate_bound: command::RateBound::default(),
             command_rate_rad_s: 0.0,
             preview,
+            anchor: None,
             height_filter: HeightFilter::new(params.height_filter_hz),
             vertical: Vertical::at_rest(g.com_height_m),
         })
@@ -469,6 +473,7 @@ impl BalanceController {
         self.commanded_share = None;
         self.rate_bound.reset();
         self.height_filter.reset();
+        self.anchor = None;
     }
 
     /// One control tick from a hal sample: copies positions, velocities and torques out of it
@@ -536,10 +541,35 @@ impl BalanceController {
     ) -> Result<BalanceTelemetry, TickError> {
         estimate::check_inputs(&self.model, q, qd, tau, out.len(), dt_s)?;
         let contact = self.support.contact();
+        // In a double support that a touchdown began, the feet are measured from the foot that
+        // stood before (the anchor): it levels the kinematics, gives the heading and the CoM,
+        // and the landed foot's position and heading are refined from it every tick. The
+        // touchdown is detected a few millimetres above the ground, and a mean over both feet
+        // would jump as the landed foot settles (docs/walking.md, *Odometry*).
+        let anchor = self.anchor.filter(|&(_, t0)| {
+            contact == [true, true] && self.time_s + dt_s - t0 <= ANCHOR_SETTLE_S
+        });
+        let measured_from = match anchor {
+            Some((a, _)) => {
+                let mut only = [false; 2];
+                only[a as usize] = true;
+                only
+            }
+            None => contact,
+        };
         let yaw = self.odometry_started.then_some(&self.feet_yaw_w);
-        let kin = estimate::world_kinematics(&self.model, q, contact, yaw);
-        let (feet_w, feet_yaw_w) = self.odometry_feet(&kin);
-        let com = estimate::com_world(&feet_w, &kin, contact);
+        let kin = estimate::world_kinematics(&self.model, q, measured_from, yaw);
+        let (mut feet_w, mut feet_yaw_w) = self.odometry_feet(&kin);
+        let com = match anchor {
+            Some((a, _)) => {
+                let com = estimate::com_world(&feet_w, &kin, measured_from);
+                let o = other(a) as usize;
+                feet_w[o] = [com[0] + kin.ankle[o].x, com[1] + kin.ankle[o].y];
+                feet_yaw_w[o] = kin.yaw[o];
+                com
+            }
+            None => estimate::com_world(&feet_w, &kin, contact),
+        };
         let heading_ref = self.next_heading_ref(&kin, &feet_yaw_w, contact, dt_s);
         // An unreachable rest posture is an error, and nothing may change before it.
         let stance = posture::stance_targets(
@@ -559,6 +589,7 @@ impl BalanceController {
         )?;
         self.feet_w = feet_w;
         self.feet_yaw_w = feet_yaw_w;
+        self.anchor = anchor;
         self.heading_ref_rad = heading_ref;
         if self.odometry_started {
             let rate = (kin.heading_rad - self.heading_rad) / dt_s;
@@ -821,6 +852,8 @@ impl BalanceController {
 
 /// Time constant of the yaw-rate estimate's low-pass, s.
 const YAW_RATE_TAU_S: f64 = 0.05;
+/// How long after a walking touchdown the landed foot is still refined from the other, s.
+const ANCHOR_SETTLE_S: f64 = 0.03;
 /// The measured height's deviation from the commanded one is held within this, m: a foot the
 /// plant or the ground has already unloaded (the controller learns of it a few ticks later)
 /// reads a body centimetres off, which is not how far a stance leg lags its command.

@@ -223,6 +223,10 @@ impl BalanceController {
                 let c = est.com_m;
                 self.feet_w[i] = [c[0] + kin.ankle[i].x, c[1] + kin.ankle[i].y];
                 self.feet_yaw_w[i] = kin.yaw[i];
+                // (Walking steps only: after a capture step the sweep of docs/results.md lost a
+                // bisection step sideways with it, 41.85 → 40.87 N·s at 90°, and gained one
+                // forward; left as it was.)
+                self.anchor = s.walk.then_some((other(s.leg), now));
                 self.last_touchdown_s = now;
                 if s.lift {
                     self.lift_done = true;
@@ -230,7 +234,7 @@ impl BalanceController {
                     self.steps_taken += 1;
                 }
                 if s.walk {
-                    return self.walk_touchdown(s.leg, now, est.com_vel_m_s);
+                    return self.walk_touchdown(s.leg, now, est);
                 }
                 Support::Double
             }

@@ -15,6 +15,9 @@ use crate::walk::{
 use ipc_types::VelocityCommand;
 use keel_robot::Leg;
 
+/// A walk ends at a touchdown faster than `stop_speed_m_s` if its capture point lies at least
+/// this far inside both feet's polygon, m.
+const STOP_CAPTURE_INSET_M: f64 = 0.03;
 /// A walk ends only with the feet this close along the heading, m.
 const FEET_ALIGNED_M: f64 = 0.06;
 /// Fraction of a stride's relative speed error the plan corrects per step.
@@ -256,9 +259,10 @@ impl BalanceController {
     }
 
     /// The phase after walking step `leg` touched down: the double support towards the next
-    /// step, or (a zero command, slow, feet side by side) standing; `v` is this tick's CoM
-    /// velocity estimate, m/s. allocates: no.
-    pub(super) fn walk_touchdown(&mut self, leg: Leg, now: f64, v: [f64; 2]) -> Support {
+    /// step, or (a zero command, slow or capturable on the ankles, feet side by side) standing,
+    /// from this tick's estimate `est`. allocates: no.
+    pub(super) fn walk_touchdown(&mut self, leg: Leg, now: f64, est: &Estimate) -> Support {
+        let v = est.com_vel_m_s;
         let stop_speed = self.model.params.walking.stop_speed_m_s;
         let still = !self.walk.filter.wants_motion(now, &self.model.gaits);
         let (i, st) = (leg as usize, other(leg) as usize);
@@ -277,7 +281,13 @@ impl BalanceController {
         self.walk.last_touchdown_s = Some(now);
         self.advance_gait();
         let v = turn(v, -self.heading_rad);
-        if !self.model.params.walking.enabled || (still && v[0].abs() < stop_speed && aligned) {
+        // Capturable on the ankles: the capture point well inside both feet's polygon.
+        let polygon = self
+            .model
+            .support_polygon(&self.feet_w, &self.feet_yaw_w, [true, true]);
+        let capturable = polygon.signed_distance(est.capture_point_m) > STOP_CAPTURE_INSET_M;
+        let slow = v[0].abs() < stop_speed || capturable;
+        if !self.model.params.walking.enabled || (still && slow && aligned) {
             self.walk.active = false;
             self.walk.last_step = None;
             self.walk.last_touchdown_s = None;

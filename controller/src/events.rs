@@ -104,7 +104,7 @@ impl ControllerWatch {
             ControllerMode::Balancing | ControllerMode::Starting => {
                 if was == ControllerMode::HalLost {
                     self.log(Kind::HalBack, false, || {
-                        "a hal answers again, but the controller does not balance (below)".into()
+                        "a hal answers again: balancing afresh from its measured joints".into()
                     });
                 } else if was == ControllerMode::Fault {
                     self.log(Kind::FaultCleared, false, || "fault cleared: balancing".into());

@@ -81,6 +81,26 @@ impl Vertical {
     }
 }
 
+/// The virtual ZMP `p̃ = c − κ(c − p)` of a real CoP `p` (m) for the CoM `c` (m), per axis;
+/// `p` itself when `κ = 1` exactly (no rounding). allocates: no.
+pub fn virtual_zmp(c: [f64; 2], p: [f64; 2], kappa: f64) -> [f64; 2] {
+    if kappa == 1.0 {
+        p
+    } else {
+        [0, 1].map(|i| c[i] - kappa * (c[i] - p[i]))
+    }
+}
+
+/// The real CoP `p = c − (c − p̃)/κ` of a virtual ZMP `p̃` (m), the inverse of
+/// [`virtual_zmp`]. allocates: no.
+pub fn real_cop(c: [f64; 2], virtual_p: [f64; 2], kappa: f64) -> [f64; 2] {
+    if kappa == 1.0 {
+        virtual_p
+    } else {
+        [0, 1].map(|i| c[i] - (c[i] - virtual_p[i]) / kappa)
+    }
+}
+
 /// Third-order observer of the measured height: the state `[z, ż, z̈]` with constant
 /// acceleration between samples, corrected by the measurement error with a triple pole at
 /// `2π·cutoff_hz` (gains `3ω, 3ω², ω³`, forward Euler). Its lag at a frequency `f` well below
@@ -172,6 +192,18 @@ mod tests {
         // And back.
         assert!((c - (c - virtual_p) / k - p).abs() < 1e-15);
         assert_eq!(Vertical::at_rest(h0).omega_ratio(g, h0), 1.0);
+    }
+
+    #[test]
+    fn the_virtual_zmp_and_the_real_cop_are_inverse_and_exact_at_kappa_1() {
+        let (c, p) = ([0.05, -0.02], [0.01, 0.03]);
+        let k = 1.13;
+        let v = virtual_zmp(c, p, k);
+        assert!((v[0] - (0.05 - k * 0.04)).abs() < 1e-15);
+        let back = real_cop(c, v, k);
+        assert!((back[0] - p[0]).abs() < 1e-15 && (back[1] - p[1]).abs() < 1e-15);
+        assert_eq!(virtual_zmp(c, p, 1.0), p);
+        assert_eq!(real_cop(c, p, 1.0), p);
     }
 
     #[test]

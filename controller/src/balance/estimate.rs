@@ -225,11 +225,7 @@ impl BalanceController {
         let zmp = self.estimated_zmp(q, tau, kin, com, contact);
         // The nominal LIPM's view of the measured CoP (`crate::vertical`).
         let k = self.omega_ratio();
-        let virtual_zmp = if k == 1.0 {
-            zmp.0
-        } else {
-            [0, 1].map(|i| com[i] - k * (com[i] - zmp.0[i]))
-        };
+        let virtual_zmp = crate::vertical::virtual_zmp(com, zmp.0, k);
         let m = &self.model;
         let (v, force) = if m.params.observer.enabled {
             if self.observer_primed {

@@ -11,6 +11,7 @@ use super::phase::{LIFT_RAMP, Support, Swing};
 use super::statics::load_split;
 use super::{BalanceController, ControllerKind, Model, other, turn};
 use crate::mpc::MpcPlan;
+use crate::vertical::{real_cop, virtual_zmp};
 use crate::walk::WalkPlanner;
 
 /// The CoP the stance feet must produce, and how they share the weight.
@@ -98,14 +99,7 @@ impl BalanceController {
         // The law works in the nominal LIPM; the ankles make the real CoP under the real load
         // (`crate::vertical`): p = c − (c − p̃)/κ.
         let (k, total_n) = (self.omega_ratio(), self.support_n());
-        // (κ = 1 exactly, standing: no arithmetic, so no rounding.)
-        let real = |p: [f64; 2]| {
-            if k == 1.0 {
-                p
-            } else {
-                [0, 1].map(|i| c[i] - (c[i] - p[i]) / k)
-            }
-        };
+        let real = |p| real_cop(c, p, k);
         let mut used_plan = false;
         let mut plan_fallback = false;
         // A walking planner's CoM (preview or the walking MPC), tracked by the LQR.
@@ -228,11 +222,7 @@ impl BalanceController {
         let cop = [split[0] + delta[0], split[1] + delta[1]];
         CopCommand {
             rest_m: rest,
-            p_des_m: if k == 1.0 {
-                cop
-            } else {
-                [0, 1].map(|i| c[i] - k * (c[i] - cop[i]))
-            },
+            p_des_m: virtual_zmp(c, cop, k),
             cop_m: cop,
             delta_m: delta,
             loads_n: loads,

@@ -767,23 +767,24 @@ impl BalanceController {
     /// bisection step sideways (41.85 → 40.87 N·s at 90°), so it is applied while walking only.
     /// allocates: no.
     fn omega_ratio(&self) -> f64 {
-        match self.model.params.vertical_model {
-            VerticalModel::Measured if self.walk.active => self
-                .vertical
-                .omega_ratio(self.model.gravity_m_s2, self.model.com_height_m),
-            _ => 1.0,
-        }
+        self.modelled_vertical().map_or(1.0, |v| {
+            v.omega_ratio(self.model.gravity_m_s2, self.model.com_height_m)
+        })
     }
 
     /// The normal load the feet carry this tick, `m(g + z̈)` while walking (`mg` standing, and
     /// with `vertical_model = "constant"`), N. allocates: no.
     fn support_n(&self) -> f64 {
-        match self.model.params.vertical_model {
-            VerticalModel::Measured if self.walk.active => {
-                self.model.mass_kg * self.vertical.support_m_s2(self.model.gravity_m_s2)
-            }
-            _ => self.model.weight_n,
-        }
+        self.modelled_vertical().map_or(self.model.weight_n, |v| {
+            self.model.mass_kg * v.support_m_s2(self.model.gravity_m_s2)
+        })
+    }
+
+    /// The vertical motion the horizontal model takes into account this tick: the estimate
+    /// while walking with `vertical_model = "measured"`, else none. allocates: no.
+    fn modelled_vertical(&self) -> Option<&Vertical> {
+        (self.model.params.vertical_model == VerticalModel::Measured && self.walk.active)
+            .then_some(&self.vertical)
     }
 
     /// The telemetry of a tick. allocates: no.

@@ -62,6 +62,16 @@ pub struct RingError {
     pub reason: String,
 }
 
+/// The reason a [`RingView`] gives for a ring whose writer has not written its header yet.
+const NOT_INITIALISED: &str = "is not initialised yet (its writer is starting): try again";
+
+impl RingError {
+    /// Whether the ring exists but its writer is still writing its header (worth a retry).
+    pub fn is_not_initialised(&self) -> bool {
+        self.reason == NOT_INITIALISED
+    }
+}
+
 /// What [`RingReader::pop`] found.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Pop<T> {
@@ -99,6 +109,47 @@ pub struct RingReader<T: Pod> {
     next: u64,
 }
 
+/// Words per slot and bytes of the whole file for a ring of `capacity` samples of `T`.
+fn layout<T: Pod>(capacity: usize) -> Result<(usize, usize), String> {
+    let size = std::mem::size_of::<T>();
+    if size > MAX_SAMPLE_BYTES || capacity == 0 {
+        return Err(format!(
+            "sample of {size} bytes or capacity {capacity} unsupported"
+        ));
+    }
+    let slot_words = 1 + size.div_ceil(8);
+    Ok((slot_words, 8 * (HEADER_WORDS + slot_words * capacity)))
+}
+
+/// The header words a ring of `T` records: magic, slot words, capacity, (word 3: the write
+/// index), sample size, type hash.
+fn header<T: Pod>(slot_words: usize, capacity: usize) -> [(usize, u64); 5] {
+    [
+        (0, MAGIC),
+        (1, slot_words as u64),
+        (2, capacity as u64),
+        (4, std::mem::size_of::<T>() as u64),
+        (5, type_hash::<T>()),
+    ]
+}
+
+/// Whether this process is in group `gid` (its effective group or a supplementary one).
+fn in_group(gid: libc::gid_t) -> bool {
+    // SAFETY: getegid has no preconditions; getgroups writes at most `n` entries into `groups`.
+    unsafe {
+        if libc::getegid() == gid {
+            return true;
+        }
+        let n = libc::getgroups(0, std::ptr::null_mut());
+        if n <= 0 {
+            return false;
+        }
+        let mut groups = vec![0 as libc::gid_t; n as usize];
+        let n = libc::getgroups(n, groups.as_mut_ptr());
+        n > 0 && groups[..n as usize].contains(&gid)
+    }
+}
+
 /// The `/dev/shm` path of ring `name` of `instance`.
 pub fn ring_path(instance: &str, name: &str) -> String {
     let clean: String = name
@@ -124,7 +175,7 @@ impl<T: Pod> ShmRing<T> {
     /// Opens (creating when absent) ring `name` of `instance` with room for `capacity` samples.
     /// Every opener must agree on `T` and `capacity`: the header records the sample's size and
     /// type, and a ring with others is refused. A ring file is created exclusively (`O_EXCL`,
-    /// mode 0600); an existing one is used only when this user owns it, nobody else may write
+    /// mode 0640: this user writes, its group may read through a [`RingView`]); an existing one is used only when this user owns it, nobody else may write
     /// it, and it has the ring's full size (a file pre-created by another user, or cut short,
     /// is refused, so it can neither feed a daemon samples nor crash it by being truncated).
     pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
@@ -133,20 +184,13 @@ impl<T: Pod> ShmRing<T> {
             path: path.clone(),
             reason,
         };
-        let size = std::mem::size_of::<T>();
-        if size > MAX_SAMPLE_BYTES || capacity == 0 {
-            return Err(err(format!(
-                "sample of {size} bytes or capacity {capacity} unsupported"
-            )));
-        }
-        let slot_words = 1 + size.div_ceil(8);
-        let len_bytes = 8 * (HEADER_WORDS + slot_words * capacity);
+        let (slot_words, len_bytes) = layout::<T>(capacity).map_err(err)?;
         let cpath = std::ffi::CString::new(path.clone()).map_err(|e| err(e.to_string()))?;
         let flags = libc::O_RDWR | libc::O_CLOEXEC | libc::O_NOFOLLOW;
         // SAFETY: plain syscalls on a path we own; the mapping is checked before use.
         let (base, created) = unsafe {
             let mut created = true;
-            let mut fd = libc::open(cpath.as_ptr(), flags | libc::O_CREAT | libc::O_EXCL, 0o600);
+            let mut fd = libc::open(cpath.as_ptr(), flags | libc::O_CREAT | libc::O_EXCL, 0o640);
             if fd < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::AlreadyExists
             {
                 created = false;
@@ -215,13 +259,7 @@ impl<T: Pod> ShmRing<T> {
         // Header: magic, slot words, capacity, (write index), sample size, type hash. The
         // creator writes them; an opener may race it and see zeros for a moment, so each word
         // is settled with a compare-exchange from zero.
-        let geometry = [
-            (0, MAGIC),
-            (1, slot_words as u64),
-            (2, capacity as u64),
-            (4, size as u64),
-            (5, type_hash::<T>()),
-        ];
+        let geometry = header::<T>(slot_words, capacity);
         for (i, want) in geometry {
             match ring
                 .word(i)
@@ -327,6 +365,118 @@ impl<T: Pod> RingReader<T> {
         self.next += 1;
         // SAFETY: the words hold the bytes of a T written by push.
         Pop::Sample(unsafe { std::ptr::read_unaligned(words.as_ptr().cast::<T>()) })
+    }
+}
+
+/// A read-only reader of a ring that exists: what a monitoring tool opens, also as another user
+/// of the ring owner's group (rings are created mode 0640). It maps the file read-only, so it
+/// can neither write samples nor disturb the writers, and it never creates a ring.
+pub struct RingView<T: Pod> {
+    reader: RingReader<T>,
+}
+
+impl<T: Pod> RingView<T> {
+    /// Opens ring `name` of `instance` for reading, positioned at its newest end. The file must
+    /// exist, have the ring's full size and a header for `T` and `capacity`, and be writable by
+    /// its owner alone; one owned by another user is read only when it is shared with one of this
+    /// process's groups and with nobody else (so a stranger's file cannot pass for a daemon's).
+    pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
+        let path = ring_path(instance, name);
+        let err = |reason: String| RingError {
+            path: path.clone(),
+            reason,
+        };
+        let (slot_words, len_bytes) = layout::<T>(capacity).map_err(err)?;
+        let cpath = std::ffi::CString::new(path.clone()).map_err(|e| err(e.to_string()))?;
+        // SAFETY: plain syscalls; the read-only mapping is checked before use.
+        let base = unsafe {
+            let fd = libc::open(
+                cpath.as_ptr(),
+                libc::O_RDONLY | libc::O_CLOEXEC | libc::O_NOFOLLOW,
+            );
+            if fd < 0 {
+                let e = std::io::Error::last_os_error();
+                return Err(err(match e.kind() {
+                    std::io::ErrorKind::NotFound => {
+                        "does not exist (is the daemon that writes it running?)".to_string()
+                    }
+                    std::io::ErrorKind::PermissionDenied => format!(
+                        "open: {e}: the ring is readable by its owner and its owner's group only (docs/deploy.md, Shared-memory permissions)"
+                    ),
+                    _ => format!("open: {e}"),
+                }));
+            }
+            let mut st: libc::stat = std::mem::zeroed();
+            if libc::fstat(fd, &mut st) != 0 {
+                let e = std::io::Error::last_os_error();
+                libc::close(fd);
+                return Err(err(format!("fstat: {e}")));
+            }
+            let refuse = if st.st_mode & 0o022 != 0 {
+                Some(format!(
+                    "is writable by others than its owner (mode {:o}): refusing it",
+                    st.st_mode & 0o777
+                ))
+            } else if st.st_uid != libc::geteuid()
+                && (st.st_mode & 0o007 != 0 || !in_group(st.st_gid))
+            {
+                Some(format!(
+                    "is owned by uid {} and not shared with this user's groups alone (gid {}, mode {:o}): refusing it",
+                    st.st_uid,
+                    st.st_gid,
+                    st.st_mode & 0o777
+                ))
+            } else if (st.st_size as usize) < len_bytes {
+                Some(format!(
+                    "is {} bytes, a ring of this layout needs {len_bytes}: cut short, or from another version",
+                    st.st_size
+                ))
+            } else {
+                None
+            };
+            if let Some(reason) = refuse {
+                libc::close(fd);
+                return Err(err(format!("exists and {reason}")));
+            }
+            let p = libc::mmap(
+                std::ptr::null_mut(),
+                len_bytes,
+                libc::PROT_READ,
+                libc::MAP_SHARED,
+                fd,
+                0,
+            );
+            libc::close(fd);
+            if p == libc::MAP_FAILED {
+                return Err(err(format!("mmap: {}", std::io::Error::last_os_error())));
+            }
+            p.cast::<AtomicU64>()
+        };
+        let ring = ShmRing::<T> {
+            map: Mapping { base, len_bytes },
+            capacity: capacity as u64,
+            slot_words,
+            _t: PhantomData,
+        };
+        for (i, want) in header::<T>(slot_words, capacity) {
+            let have = ring.word(i).load(Ordering::Acquire);
+            if have == 0 {
+                return Err(err(NOT_INITIALISED.to_string()));
+            }
+            if have != want {
+                return Err(err(format!(
+                    "has a different layout (header word {i} is {have:#x}, expected {want:#x}; sample size and type are words 4 and 5): another sample type, capacity or version?"
+                )));
+            }
+        }
+        Ok(Self {
+            reader: ring.into_reader(),
+        })
+    }
+
+    /// The next sample, if any. allocates: no, blocks: no.
+    pub fn pop(&mut self) -> Pop<T> {
+        self.reader.pop()
     }
 }
 
@@ -464,6 +614,68 @@ mod tests {
         let _a = ShmRing::<S>::open(&i, &n, 8).unwrap();
         std::os::unix::fs::chown(&path, Some(65534), Some(65534)).unwrap();
         let e = ShmRing::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("owned by uid 65534"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_view_reads_what_the_writer_pushes_and_never_creates_a_ring() {
+        let (i, n) = name("view");
+        let e = RingView::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("does not exist"), "{e}");
+        assert!(!std::path::Path::new(&ring_path(&i, &n)).exists());
+        let w = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(ring_path(&i, &n))
+            .unwrap()
+            .permissions()
+            .mode();
+        // Created for the owner to read and write and (umask permitting) its group to read;
+        // nobody else, and nobody but the owner writes.
+        assert_eq!(mode & 0o600, 0o600, "mode {mode:o}");
+        assert_eq!(mode & 0o137, 0, "mode {mode:o}");
+        w.push(&s(1));
+        let mut v = RingView::<S>::open(&i, &n, 8).unwrap();
+        assert_eq!(v.pop(), Pop::Empty);
+        w.push(&s(2));
+        assert_eq!(v.pop(), Pop::Sample(s(2)));
+        let e = RingView::<Other>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("header word 5"), "{e}");
+        let e = RingView::<S>::open(&i, &n, 4).err().unwrap();
+        assert!(e.reason.contains("header word 2"), "{e}");
+        std::fs::set_permissions(ring_path(&i, &n), std::fs::Permissions::from_mode(0o660))
+            .unwrap();
+        let e = RingView::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("writable by others"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn a_view_reads_another_users_ring_only_when_shared_with_its_group_alone() {
+        // SAFETY: geteuid and getegid have no preconditions.
+        let (uid, gid) = unsafe { (libc::geteuid(), libc::getegid()) };
+        if uid != 0 {
+            eprintln!("skipped: needs root to give a file to another user");
+            return;
+        }
+        let (i, n) = name("group");
+        let path = ring_path(&i, &n);
+        let w = ShmRing::<S>::open(&i, &n, 8).unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o640)).unwrap();
+        // Another user's ring, in this process's group: a monitor of the service's group.
+        std::os::unix::fs::chown(&path, Some(65534), Some(gid)).unwrap();
+        let mut v = RingView::<S>::open(&i, &n, 8).unwrap();
+        w.push(&s(3));
+        assert_eq!(v.pop(), Pop::Sample(s(3)));
+        // Also readable by everyone: not a file the service made.
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let e = RingView::<S>::open(&i, &n, 8).err().unwrap();
+        assert!(e.reason.contains("owned by uid 65534"), "{e}");
+        // Shared with a group this process is not in.
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o640)).unwrap();
+        std::os::unix::fs::chown(&path, None, Some(65534)).unwrap();
+        let e = RingView::<S>::open(&i, &n, 8).err().unwrap();
         assert!(e.reason.contains("owned by uid 65534"), "{e}");
         remove_rings(&i);
     }

@@ -154,17 +154,17 @@ mod tests {
     }
 }
 
-/// Error opening an iceoryx2 port. Its source is iceoryx2's own typed error.
+/// Error opening an iceoryx2 port, with iceoryx2's own typed error in its message (not also as
+/// a chained source, which would print it twice in an error chain).
 #[derive(Debug, thiserror::Error)]
-#[error("iceoryx2: cannot open {what} on service `{service}`: {source}")]
+#[error("iceoryx2: cannot open {what} on service `{service}`: {cause}")]
 pub struct IpcError {
     /// What was being opened.
     pub what: &'static str,
     /// Service name (or instance, for the node).
     pub service: String,
     /// The iceoryx2 error.
-    #[source]
-    pub source: Box<dyn std::error::Error + Send + Sync + 'static>,
+    pub cause: Box<dyn std::error::Error + Send + Sync + 'static>,
 }
 
 fn ipc_err(
@@ -175,7 +175,7 @@ fn ipc_err(
     IpcError {
         what,
         service: service.to_string(),
-        source: Box::new(e),
+        cause: Box::new(e),
     }
 }
 
@@ -739,5 +739,9 @@ mod restart_tests {
         assert_eq!(next.slot(), 1);
         next.write(sample(2));
         assert_eq!(reader.read().header.seq, 2);
+        drop((next, late, reader, node));
+        for f in global_mgmt_files(&instance) {
+            let _ = std::fs::remove_file(f);
+        }
     }
 }

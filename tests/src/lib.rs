@@ -77,16 +77,52 @@ pub fn bin(name: &str) -> PathBuf {
     bin_dir().join(name)
 }
 
-/// A shared-memory instance name unique to this test process and call.
+/// A shared-memory instance name unique to this test process and call. Its files are removed
+/// when the test process exits: many tests kill `keel sim` or a daemon with SIGKILL, which
+/// leaves the instance's rings and iceoryx2 files behind (hundreds of megabytes of `/dev/shm`
+/// per suite run otherwise).
 pub fn unique_instance(tag: &str) -> String {
     static N: AtomicU32 = AtomicU32::new(0);
+    static AT_EXIT: std::sync::Once = std::sync::Once::new();
     let n = N.fetch_add(1, Ordering::Relaxed);
     let tag: String = tag
         .chars()
         .filter(|c| c.is_ascii_alphanumeric())
         .take(10)
         .collect();
-    format!("t{}{}x{}", tag, std::process::id(), n)
+    let instance = format!("t{}{}x{}", tag, std::process::id(), n);
+    INSTANCES
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .push(instance.clone());
+    AT_EXIT.call_once(|| {
+        // SAFETY: registers a plain function; it runs once, at exit.
+        unsafe { libc::atexit(remove_test_instances) };
+    });
+    instance
+}
+
+/// Instances [`unique_instance`] gave out in this process.
+static INSTANCES: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+
+extern "C" fn remove_test_instances() {
+    let list = INSTANCES.lock().unwrap_or_else(|e| e.into_inner());
+    for instance in list.iter() {
+        remove_instance_files(instance);
+    }
+}
+
+/// Removes what a run of `instance` leaves in `/dev/shm` (rings, iceoryx2 segments and its
+/// node counter) and its iceoryx2 service files in `/tmp/iceoryx2/services`.
+pub fn remove_instance_files(instance: &str) {
+    let prefix = format!("keel_{instance}_");
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services"] {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
 }
 
 /// Holds the machine-wide simulation lock while alive.

@@ -243,3 +243,112 @@ fn stat_and_latency_attach_to_a_running_simulation() {
         assert!(metrics.contains(&m), "{m} missing: {e}");
     }
 }
+
+/// `keel` run as uid 65534 with `gid` as its only group, from a copy of the binary that user
+/// can reach (the build tree may sit under a directory only root enters).
+fn keel_as(exe: &std::path::Path, gid: u32, args: &[&str]) -> std::process::Output {
+    use std::os::unix::process::CommandExt;
+    std::process::Command::new(exe)
+        .args(args)
+        .uid(65534)
+        .gid(gid)
+        .env("HOME", "/tmp")
+        .env("KEEL_NO_DAEMON_BUILD", "1")
+        .output()
+        .expect("keel runs")
+}
+
+#[test]
+fn a_monitor_of_the_service_group_reads_the_telemetry_and_nobody_else_can() {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        eprintln!("skipped: needs root to run the monitor as another user");
+        return;
+    }
+    let _lock = keel_tests::lockstep_lock();
+    let instance = keel_tests::unique_instance("group");
+    let _sim = Kill(
+        keel_tests::keel()
+            .args(["sim", "--lockstep", "--duration", "3600", "--json"])
+            .args(["--instance", &instance])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // The daemons run as root, so root's group (0) is the service group here.
+    let dir = std::env::temp_dir().join(format!("keel-monitor-{instance}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let exe = dir.join("keel");
+    std::fs::copy(keel_tests::bin("keel"), &exe).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    for p in [&dir, &exe] {
+        std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    let stat = [
+        "stat",
+        "--instance",
+        &instance,
+        "--count",
+        "2",
+        "--interval",
+        "0.3",
+        "--json",
+    ];
+
+    let out = keel_as(&exe, 0, &stat);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    assert!(f(&v["controller"], "rate_hz") > 0.0, "{v}");
+    assert!(f(&v["hal"], "rate_hz") > 0.0, "{v}");
+    assert_eq!(v["balance"]["mode"], "balancing", "{v}");
+    assert_eq!(v["buses"].as_array().unwrap().len(), 4, "{v}");
+    // The iceoryx2 boards are the service user's alone: left out, and said why.
+    assert!(v["joints"].is_null(), "{v}");
+    assert!(v["boards"].as_str().is_some_and(|s| !s.is_empty()), "{v}");
+
+    // Outside the group: nothing to read, and told why.
+    let out = keel_as(&exe, 65534, &stat);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a stranger read the telemetry");
+    assert!(stderr.contains("Permission denied"), "{stderr}");
+
+    // Inside the group: no writing a ring, no commanding the robot.
+    let ring = format!("/dev/shm/keel_{instance}_ring_telemetry");
+    let size = std::fs::metadata(&ring).unwrap().len();
+    let wrote = {
+        use std::os::unix::process::CommandExt;
+        std::process::Command::new("sh")
+            .args(["-c", &format!(": >> {ring}")])
+            .uid(65534)
+            .gid(0)
+            .status()
+            .unwrap()
+    };
+    assert!(
+        !wrote.success(),
+        "a monitor of the group opened a ring for writing"
+    );
+    assert_eq!(std::fs::metadata(&ring).unwrap().len(), size);
+    let out = keel_as(
+        &exe,
+        0,
+        &[
+            "teleop",
+            "--instance",
+            &instance,
+            "--vx",
+            "0.2",
+            "--for",
+            "0.5",
+        ],
+    );
+    assert!(
+        !out.status.success(),
+        "a monitor of the group sent velocity commands: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -6,7 +6,7 @@
 //! a blackboard reader copies the newest value), and nothing here is on a tick path.
 
 use anyhow::{Context, bail};
-use ipc_types::ring::{Pop, RingReader, ShmRing, ring_path};
+use ipc_types::ring::{Pop, RingReader, RingView, ShmRing, ring_path};
 use ipc_types::services as svc;
 use ipc_types::timing::TimingSample;
 use ipc_types::{
@@ -38,12 +38,11 @@ pub fn is_live(instance: &str, within: Duration) -> bool {
     if !ring_exists(instance, svc::HAL_TELEMETRY_RING) {
         return false;
     }
-    let Ok(ring) =
-        ShmRing::<HalTelemetry>::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY)
+    let Ok(mut r) =
+        RingView::<HalTelemetry>::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY)
     else {
         return false;
     };
-    let mut r = ring.into_reader();
     let t0 = Instant::now();
     while t0.elapsed() < within {
         if matches!(r.pop(), Pop::Sample(_)) {
@@ -90,6 +89,17 @@ pub fn resolve_instance(requested: Option<&str>) -> anyhow::Result<String> {
 pub fn wait_live(instance: &str, timeout: Duration) -> anyhow::Result<()> {
     let t0 = Instant::now();
     while !is_live(instance, Duration::from_millis(200)) {
+        if ring_exists(instance, svc::HAL_TELEMETRY_RING) {
+            // There, but not ours to read (another user's, outside its group): say so now.
+            match RingView::<HalTelemetry>::open(
+                instance,
+                svc::HAL_TELEMETRY_RING,
+                svc::STREAM_CAPACITY,
+            ) {
+                Err(e) if !e.is_not_initialised() => bail!("instance `{instance}`: {e}"),
+                _ => {}
+            }
+        }
         if t0.elapsed() > timeout {
             bail!(
                 "instance `{instance}` is not running (its hal published nothing for {:.0} s); running: [{}]",
@@ -120,9 +130,20 @@ pub fn shm_buses(instance: &str) -> Vec<String> {
     out
 }
 
+/// How a [`Stream`] reads its ring.
+enum Source<T: ipc_types::ring::Pod> {
+    /// Read-only: the ring existed (its writer's, perhaps another user of this user's group).
+    View(RingView<T>),
+    /// Created here because its writer has not started yet (`keel sim` attaching first).
+    Own(RingReader<T>),
+}
+
+/// How long [`Stream::open`] waits for a ring's writer to finish its header.
+const WAIT_HEADER: Duration = Duration::from_millis(500);
+
 /// What a reader takes from a ring, and what it lost by falling a whole ring behind.
 pub struct Stream<T: ipc_types::ring::Pod> {
-    reader: RingReader<T>,
+    reader: Source<T>,
     /// Samples lost so far.
     pub lost: u64,
     /// Samples taken so far.
@@ -130,10 +151,26 @@ pub struct Stream<T: ipc_types::ring::Pod> {
 }
 
 impl<T: ipc_types::ring::Pod> Stream<T> {
-    /// A reader of ring `name` (created when absent: open only rings that exist or will).
-    pub fn open(instance: &str, name: &str, capacity: usize) -> anyhow::Result<Self> {
+    /// A reader of ring `name`: read-only when the ring exists, else (with `create`) created,
+    /// so open only rings that exist or will. A ring whose writer is still writing its header
+    /// is waited for. Without `create` a missing ring is an error: a ring made by a monitor
+    /// of another user would be refused by the daemon that should write it.
+    pub fn open(instance: &str, name: &str, capacity: usize, create: bool) -> anyhow::Result<Self> {
+        let t0 = Instant::now();
+        let reader = loop {
+            if create && !ring_exists(instance, name) {
+                break Source::Own(ShmRing::<T>::open(instance, name, capacity)?.into_reader());
+            }
+            match RingView::<T>::open(instance, name, capacity) {
+                Ok(v) => break Source::View(v),
+                Err(e) if e.is_not_initialised() && t0.elapsed() < WAIT_HEADER => {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                Err(e) => return Err(e.into()),
+            }
+        };
         Ok(Self {
-            reader: ShmRing::<T>::open(instance, name, capacity)?.into_reader(),
+            reader,
             lost: 0,
             taken: 0,
         })
@@ -142,7 +179,11 @@ impl<T: ipc_types::ring::Pod> Stream<T> {
     /// Takes every waiting sample.
     pub fn drain(&mut self, mut take: impl FnMut(T)) {
         loop {
-            match self.reader.pop() {
+            let next = match &mut self.reader {
+                Source::View(v) => v.pop(),
+                Source::Own(r) => r.pop(),
+            };
+            match next {
                 Pop::Sample(s) => {
                     self.taken += 1;
                     take(s)
@@ -166,6 +207,14 @@ pub struct Attached {
     pub timing: Stream<TimingSample>,
     /// The emulated CAN buses: name and frames.
     pub can: Vec<(String, Stream<ShmFrame>)>,
+    /// The joint-state and joint-command boards, or why they could not be opened: they are
+    /// iceoryx2 services, which only the service user can open (a monitor of its group reads
+    /// the rings alone).
+    pub boards: Result<Boards, String>,
+}
+
+/// The iceoryx2 boards between hal and controller, read from another process.
+pub struct Boards {
     /// The joint-state board (hal → controller).
     pub states: svc::BoardReader<JointStateSample>,
     /// The joint-command board (controller → hal).
@@ -173,39 +222,71 @@ pub struct Attached {
     _node: iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,
 }
 
+impl Boards {
+    fn open(instance: &str) -> anyhow::Result<Self> {
+        let node = svc::node(instance)?;
+        Ok(Self {
+            states: svc::BoardReader::open(&node, svc::JOINT_STATE)
+                .context("opening the joint-state board")?,
+            commands: svc::BoardReader::open(&node, svc::JOINT_COMMAND)
+                .context("opening the joint-command board")?,
+            _node: node,
+        })
+    }
+}
+
+/// Whether this user may create `instance`'s rings: it runs the instance (owns its hal's
+/// telemetry ring), or nothing of the instance runs yet.
+fn owns_instance(instance: &str) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match std::fs::metadata(ring_path(instance, svc::HAL_TELEMETRY_RING)) {
+        // SAFETY: geteuid has no preconditions.
+        Ok(m) => m.uid() == unsafe { libc::geteuid() },
+        Err(_) => true,
+    }
+}
+
 impl Attached {
     /// Opens every stream of `instance`. With `expect_truth` the truth ring is opened even
     /// before it exists (a `keel sim` that attaches before starting the plant); otherwise only
     /// when it exists. `buses` names the emulated buses to read (their rings may not exist
-    /// yet); `None` takes those found on disk.
+    /// yet); `None` takes those found on disk. Only the instance's own user creates a ring
+    /// that is missing; another user (of the service's group) reads the rings that exist, and
+    /// the boards are left out with the reason.
     pub fn open(
         instance: &str,
         expect_truth: bool,
         buses: Option<Vec<String>>,
     ) -> anyhow::Result<Self> {
-        let truth = (expect_truth || ring_exists(instance, svc::TRUTH_RING))
-            .then(|| Stream::open(instance, svc::TRUTH_RING, svc::STREAM_CAPACITY))
+        let own = owns_instance(instance);
+        let truth = ((own && expect_truth) || ring_exists(instance, svc::TRUTH_RING))
+            .then(|| Stream::open(instance, svc::TRUTH_RING, svc::STREAM_CAPACITY, own))
             .transpose()?;
         let buses = buses.unwrap_or_else(|| shm_buses(instance));
         let mut can = Vec::new();
         for b in buses {
             can.push((
                 b.clone(),
-                Stream::open(instance, &svc::can_bus_frames(&b), RX_BUFFER_FRAMES)?,
+                Stream::open(instance, &svc::can_bus_frames(&b), RX_BUFFER_FRAMES, own)?,
             ));
         }
-        let node = svc::node(instance)?;
+        let boards = Boards::open(instance).map_err(|e| e.to_string());
+        match &boards {
+            // The service user itself: the boards are there to open.
+            Err(e) if own => bail!("{e}"),
+            Err(e) => eprintln!(
+                "keel: instance `{instance}` belongs to another user: reading its rings only, not \
+                 the joint boards ({e})"
+            ),
+            Ok(_) => {}
+        }
         Ok(Self {
-            telemetry: Stream::open(instance, svc::TELEMETRY_RING, svc::STREAM_CAPACITY)?,
-            hal: Stream::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY)?,
+            telemetry: Stream::open(instance, svc::TELEMETRY_RING, svc::STREAM_CAPACITY, own)?,
+            hal: Stream::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY, own)?,
             truth,
-            timing: Stream::open(instance, svc::TIMING_RING, svc::TIMING_CAPACITY)?,
+            timing: Stream::open(instance, svc::TIMING_RING, svc::TIMING_CAPACITY, own)?,
             can,
-            states: svc::BoardReader::open(&node, svc::JOINT_STATE)
-                .context("opening the joint-state board")?,
-            commands: svc::BoardReader::open(&node, svc::JOINT_COMMAND)
-                .context("opening the joint-command board")?,
-            _node: node,
+            boards,
         })
     }
 }

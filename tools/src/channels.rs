@@ -351,8 +351,10 @@ impl Sampler {
             );
             buses.push(bus.clone());
         }
-        let last_state = att.states.read().header.seq;
-        let last_command = att.commands.read().header.seq;
+        let (last_state, last_command) = match &att.boards {
+            Ok(b) => (b.states.read().header.seq, b.commands.read().header.seq),
+            Err(_) => (0, 0),
+        };
         Ok((
             Self {
                 att,
@@ -369,21 +371,24 @@ impl Sampler {
     /// Adds everything new to `b`; returns how many samples.
     pub fn sample(&mut self, b: &mut Batch) -> usize {
         let before = b.len();
-        let s = self.att.states.read();
-        if s.header.seq != self.last_state && s.header.seq != 0 {
-            if self.last_state != 0 {
-                self.skipped_states += s.header.seq.saturating_sub(self.last_state + 1);
+        // A monitor of the service's group records without the boards (see `Attached`).
+        if let Ok(boards) = &self.att.boards {
+            let s = boards.states.read();
+            if s.header.seq != self.last_state && s.header.seq != 0 {
+                if self.last_state != 0 {
+                    self.skipped_states += s.header.seq.saturating_sub(self.last_state + 1);
+                }
+                self.last_state = s.header.seq;
+                b.states.push(s);
             }
-            self.last_state = s.header.seq;
-            b.states.push(s);
-        }
-        let c = self.att.commands.read();
-        if c.header.seq != self.last_command && c.header.seq != 0 {
-            if self.last_command != 0 {
-                self.skipped_commands += c.header.seq.saturating_sub(self.last_command + 1);
+            let c = boards.commands.read();
+            if c.header.seq != self.last_command && c.header.seq != 0 {
+                if self.last_command != 0 {
+                    self.skipped_commands += c.header.seq.saturating_sub(self.last_command + 1);
+                }
+                self.last_command = c.header.seq;
+                b.commands.push(c);
             }
-            self.last_command = c.header.seq;
-            b.commands.push(c);
         }
         self.att.telemetry.drain(|t| b.tel.push(t));
         self.att.hal.drain(|h| b.hal.push(h));

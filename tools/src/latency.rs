@@ -356,6 +356,9 @@ fn ping(a: &LatencyArgs, mode: &str, bus: &str) -> anyhow::Result<Measured> {
     })();
     let out = child.wait_with_output()?;
     ipc_types::ring::remove_rings(&instance);
+    for f in ipc_types::services::global_mgmt_files(&instance) {
+        let _ = std::fs::remove_file(f);
+    }
     let m = result?;
     if !out.status.success() {
         bail!(
@@ -715,11 +718,13 @@ fn end_to_end(instance: &str, duration: Duration) -> anyhow::Result<EndToEnd> {
         instance,
         svc::HAL_TELEMETRY_RING,
         svc::STREAM_CAPACITY,
+        false,
     )?;
     let mut timing = attach::Stream::<ipc_types::timing::TimingSample>::open(
         instance,
         svc::TIMING_RING,
         svc::TIMING_CAPACITY,
+        false,
     )?;
     // Joint-state sequence → (replies in, state published), for the last few hundred cycles.
     let mut states: HashMap<u64, (u64, u64)> = HashMap::new();

@@ -231,6 +231,7 @@ pub fn run(a: &RecordArgs) -> anyhow::Result<()> {
         &instance,
         ipc_types::services::HAL_TELEMETRY_RING,
         ipc_types::services::STREAM_CAPACITY,
+        false,
     )?;
     let mut last_seen = Instant::now();
     loop {

@@ -193,26 +193,37 @@ fn view(
     bitrate: &dyn Fn(&str) -> u32,
     rate_hz: f64,
 ) -> Value {
-    let state = att.states.read();
-    let command = att.commands.read();
-    let n = (state.joint_count as usize).min(robot.joints.len());
-    let joints: Vec<Value> = (0..n)
-        .map(|i| {
-            let j = &robot.joints[i];
-            let s = &state.joints[i];
-            let c = &command.joints[i];
-            let near = |v: f64, lo: f64, hi: f64| (v - lo).min(hi - v) < 0.05 * (hi - lo);
-            json!({
-                "name": j.name, "position_rad": s.position_rad, "velocity_rad_s": s.velocity_rad_s,
-                "torque_nm": s.torque_nm,
-                "status": crate::channels::status_name(s.status()),
-                "limits_rad": [j.position_min_rad, j.position_max_rad],
-                "torque_limit_nm": j.torque_limit_nm(),
-                "near_position_limit": near(s.position_rad, j.position_min_rad, j.position_max_rad),
-                "torque_ff_command_nm": c.torque_ff_nm,
-            })
-        })
-        .collect();
+    // The boards are the service user's alone: a monitor of its group shows the rest.
+    let boards = att.boards.as_ref().ok();
+    let (joints, hal_flags) = match boards {
+        Some(b) => {
+            let state = b.states.read();
+            let command = b.commands.read();
+            let n = (state.joint_count as usize).min(robot.joints.len());
+            let joints = (0..n)
+                .map(|i| {
+                    let j = &robot.joints[i];
+                    let s = &state.joints[i];
+                    let c = &command.joints[i];
+                    let near = |v: f64, lo: f64, hi: f64| (v - lo).min(hi - v) < 0.05 * (hi - lo);
+                    json!({
+                        "name": j.name, "position_rad": s.position_rad, "velocity_rad_s": s.velocity_rad_s,
+                        "torque_nm": s.torque_nm,
+                        "status": crate::channels::status_name(s.status()),
+                        "limits_rad": [j.position_min_rad, j.position_max_rad],
+                        "torque_limit_nm": j.torque_limit_nm(),
+                        "near_position_limit": near(s.position_rad, j.position_min_rad, j.position_max_rad),
+                        "torque_ff_command_nm": c.torque_ff_nm,
+                    })
+                })
+                .collect::<Vec<Value>>();
+            (
+                Value::from(joints),
+                crate::channels::hal_flag_names(state.hal_flags).into(),
+            )
+        }
+        None => (Value::Null, Value::Null),
+    };
     let buses: Vec<Value> = w
         .bus_bits
         .iter()
@@ -252,7 +263,7 @@ fn view(
         },
         "hal": {
             "rate_hz": w.cycles as f64 / elapsed,
-            "flags": crate::channels::hal_flag_names(state.hal_flags),
+            "flags": hal_flags,
             "wakeup": pct(&w.hal_wake), "reply_wait": pct(&w.reply),
             "watchdog_trips": counters.watchdog_trips, "stale_replies": counters.stale_replies,
             "joint_loss_trips": counters.joint_loss_trips, "frames_tx": counters.frames_tx,
@@ -262,6 +273,7 @@ fn view(
         "self_timing": self_timing,
         "buses": buses,
         "joints": joints,
+        "boards": att.boards.as_ref().err(),
         "balance": tel.map(|t| json!({
             "com": t.com_m, "com_vel": t.com_vel_m_s, "zmp_estimated": t.zmp_estimated_m,
             "zmp_desired": t.zmp_desired_m, "zmp_margin_m": t.zmp_margin_m,
@@ -386,6 +398,13 @@ fn render(v: &Value) -> String {
             b["capture_point_margin_m"].as_f64().unwrap_or(0.0) * 1e3,
             b["steps_taken"]
         );
+    }
+    if let Some(why) = v["boards"].as_str() {
+        let _ = writeln!(
+            o,
+            "joints: not shown, the joint boards are not readable here ({why})"
+        );
+        return o;
     }
     let _ = writeln!(
         o,

@@ -370,6 +370,16 @@ mod tests {
     #[test]
     fn shm_bus_passes_the_conformance_suite() {
         let instance = unique("conf");
+        struct RemoveRings(String);
+        impl Drop for RemoveRings {
+            fn drop(&mut self) {
+                ipc_types::ring::remove_rings(&self.0);
+                for f in ipc_types::services::global_mgmt_files(&self.0) {
+                    let _ = std::fs::remove_file(f);
+                }
+            }
+        }
+        let _cleanup = RemoveRings(instance.clone());
         run_all(|| {
             let interface = format!("shm:conf_{}", unique(""));
             let instance = instance.clone();

@@ -40,6 +40,13 @@ pub struct HalConfig {
     /// MIT law `kp·(p − q) + kd·(v − q̇) + τ` produces at the measured state (docs/safety.md:
     /// why it is not yet the default).
     pub torque_cap: TorqueCap,
+    /// What the hal does with a reply whose position is implausible (outside the limits by
+    /// more than 0.5 rad, or a jump no motor makes): `report` (default) counts, flags and logs
+    /// it but still passes it on; `refuse` never passes it on (the joint goes stale, and after
+    /// `watchdog_ticks` such replies in a row the hal gives up on the joint: every joint
+    /// damped). `refuse` is right for a robot whose legs move only as their motors drive them;
+    /// the simulated plant's do not (docs/safety.md).
+    pub implausible_positions: ImplausiblePositions,
     /// Real-time settings of the cycle thread.
     pub realtime: RealtimeConfig,
 }
@@ -53,6 +60,17 @@ pub enum TorqueCap {
     FeedForward,
     /// The limit bounds the whole law's torque at the measured state.
     WholeLaw,
+}
+
+/// `[hal] implausible_positions`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImplausiblePositions {
+    /// Counted, flagged and logged, and still passed on.
+    #[default]
+    Report,
+    /// Counted, flagged and logged, and never passed on.
+    Refuse,
 }
 
 impl Default for HalConfig {
@@ -69,6 +87,7 @@ impl Default for HalConfig {
             startup_attempts: 5,
             lockstep_timeout_ms: 10_000.0,
             torque_cap: TorqueCap::FeedForward,
+            implausible_positions: ImplausiblePositions::Report,
             realtime: RealtimeConfig {
                 fifo_priority: 80,
                 lock_memory: true,

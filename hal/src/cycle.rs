@@ -113,6 +113,8 @@ pub struct Hal<B: CanBus> {
     buses: BusSet<B>,
     damping_kd: f64,
     watchdog_ticks: u32,
+    /// `[hal] implausible_positions = "refuse"`: implausible positions are not passed on.
+    refuse_implausible: bool,
     state: JointStateSample,
     last_command: Option<JointCommandSample>,
     missed: u32,
@@ -198,6 +200,8 @@ impl<B: CanBus> Hal<B> {
             buses,
             damping_kd: cfg.damping_kd_nm_s_per_rad,
             watchdog_ticks: cfg.watchdog_ticks,
+            refuse_implausible: cfg.implausible_positions
+                == crate::config::ImplausiblePositions::Refuse,
             state,
             last_command: None,
             missed: 0,
@@ -722,12 +726,18 @@ impl<B: CanBus> Hal<B> {
                         self.flag_implausible(i);
                         return;
                     }
+                    Verdict::Jump { .. } | Verdict::OutsideWindow(_) if self.refuse_implausible => {
+                        // `implausible_positions = "refuse"`: never fed to the controller, as
+                        // a torque no motor makes.
+                        self.flag_implausible(i);
+                        return;
+                    }
                     Verdict::Jump { .. } | Verdict::OutsideWindow(_) => {
-                        // Counted, flagged and logged, but still fed: the simulated plant
-                        // moves joints this way at the edge of a leg's reach (its stance legs
-                        // follow the CoM by inverse kinematics, not limited by the motors), so
-                        // refusing these readings would make the hal drop a robot that can
-                        // still recover. See docs/safety.md.
+                        // Counted, flagged and logged, but still fed (the default): the
+                        // simulated plant moves joints this way at the edge of a leg's reach
+                        // (its stance legs follow the CoM by inverse kinematics, not limited by
+                        // the motors), so refusing these readings would make the hal drop a
+                        // robot that can still recover. See docs/safety.md.
                         self.flag_implausible(i);
                         self.supervisors[i].believe(&reading);
                     }
@@ -1163,6 +1173,45 @@ mod tests {
             let s = *h.cycle(Some(&command(&r, 3 + k, 10.0)), soon());
             assert_eq!(s.counters.implausible_replies, 1, "cycle {k}");
             assert_eq!(s.joints[knee].flags & joint_flags::IMPLAUSIBLE, 0);
+        }
+    }
+
+    #[test]
+    fn with_refuse_a_stray_set_zero_is_never_fed_and_the_joint_is_given_up() {
+        let r = RobotConfig::reference();
+        let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
+        let cfg = HalConfig {
+            implausible_positions: crate::config::ImplausiblePositions::Refuse,
+            ..HalConfig::default()
+        };
+        let mut h = hal_with(&r, &[], &cfg);
+        h.start(1_000_000, 1, &r, &mut UntilDeadline).unwrap();
+        let s = *h.cycle(Some(&command(&r, 1, 10.0)), soon());
+        let before = s.joints[knee].position_rad;
+        assert_eq!(s.joints[knee].status(), JointStatus::Fresh);
+        let id = r.joints[knee].can_id;
+        driver(&mut h, &r, "left_knee").on_frame(&mit::special_frame(id, Special::SetZero));
+        let ticks = u64::from(cfg.watchdog_ticks);
+        for k in 1..=ticks + 2 {
+            let s = *h.cycle(Some(&command(&r, 1 + k, 10.0)), soon());
+            // The jumped reading never reaches the controller: the last good one, stale.
+            assert_eq!(s.joints[knee].position_rad, before, "cycle {k}");
+            assert_eq!(s.joints[knee].status(), JointStatus::Stale, "cycle {k}");
+            assert_ne!(s.joints[knee].flags & joint_flags::IMPLAUSIBLE, 0);
+            assert_eq!(s.counters.implausible_replies, k);
+            // The new zero never becomes plausible: after watchdog_ticks in a row the hal
+            // gives up on the joint and damps every joint.
+            let gave_up = k >= ticks;
+            assert_eq!(
+                s.hal_flags & hal_flags::DRIVER_FAULT != 0,
+                gave_up,
+                "cycle {k}"
+            );
+            if k > ticks {
+                for j in 0..r.joints.len() {
+                    assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
+                }
+            }
         }
     }
 

@@ -133,6 +133,43 @@ fn header<T: Pod>(slot_words: usize, capacity: usize) -> [(usize, u64); 5] {
     ]
 }
 
+/// `fstat` of `fd`, closing it when that fails.
+///
+/// # Safety
+/// `fd` is an open descriptor this caller owns.
+unsafe fn stat_or_close(fd: libc::c_int) -> Result<libc::stat, String> {
+    // SAFETY: `st` is plain data fstat fills; `fd` is ours (the caller's promise).
+    unsafe {
+        let mut st: libc::stat = std::mem::zeroed();
+        if libc::fstat(fd, &mut st) != 0 {
+            let e = std::io::Error::last_os_error();
+            libc::close(fd);
+            return Err(format!("fstat: {e}"));
+        }
+        Ok(st)
+    }
+}
+
+/// Maps the first `len` bytes of `fd` shared with protection `prot`, and closes `fd`.
+///
+/// # Safety
+/// `fd` is an open descriptor this caller owns, of a file at least `len` bytes long.
+unsafe fn map_and_close(
+    fd: libc::c_int,
+    len: usize,
+    prot: libc::c_int,
+) -> Result<*mut AtomicU64, String> {
+    // SAFETY: a fresh mapping of the caller's descriptor; nothing else is touched.
+    unsafe {
+        let p = libc::mmap(std::ptr::null_mut(), len, prot, libc::MAP_SHARED, fd, 0);
+        libc::close(fd);
+        if p == libc::MAP_FAILED {
+            return Err(format!("mmap: {}", std::io::Error::last_os_error()));
+        }
+        Ok(p.cast::<AtomicU64>())
+    }
+}
+
 /// Whether this process is in group `gid` (its effective group or a supplementary one).
 fn in_group(gid: libc::gid_t) -> bool {
     // SAFETY: getegid has no preconditions; getgroups writes at most `n` entries into `groups`.
@@ -175,9 +212,10 @@ impl<T: Pod> ShmRing<T> {
     /// Opens (creating when absent) ring `name` of `instance` with room for `capacity` samples.
     /// Every opener must agree on `T` and `capacity`: the header records the sample's size and
     /// type, and a ring with others is refused. A ring file is created exclusively (`O_EXCL`,
-    /// mode 0640: this user writes, its group may read through a [`RingView`]); an existing one is used only when this user owns it, nobody else may write
-    /// it, and it has the ring's full size (a file pre-created by another user, or cut short,
-    /// is refused, so it can neither feed a daemon samples nor crash it by being truncated).
+    /// mode 0640: this user writes, its group may read through a [`RingView`]); an existing one
+    /// is used only when this user owns it, nobody else may write it, and it has the ring's
+    /// full size (a file pre-created by another user, or cut short, is refused, so it can
+    /// neither feed a daemon samples nor crash it by being truncated).
     pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
         let path = ring_path(instance, name);
         let err = |reason: String| RingError {
@@ -199,12 +237,7 @@ impl<T: Pod> ShmRing<T> {
             if fd < 0 {
                 return Err(err(format!("open: {}", std::io::Error::last_os_error())));
             }
-            let mut st: libc::stat = std::mem::zeroed();
-            if libc::fstat(fd, &mut st) != 0 {
-                let e = std::io::Error::last_os_error();
-                libc::close(fd);
-                return Err(err(format!("fstat: {e}")));
-            }
+            let st = stat_or_close(fd).map_err(err)?;
             if !created {
                 let refuse = if st.st_uid != libc::geteuid() {
                     Some(format!(
@@ -236,19 +269,9 @@ impl<T: Pod> ShmRing<T> {
                 libc::unlink(cpath.as_ptr());
                 return Err(err(format!("ftruncate: {e}")));
             }
-            let p = libc::mmap(
-                std::ptr::null_mut(),
-                len_bytes,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                fd,
-                0,
-            );
-            libc::close(fd);
-            if p == libc::MAP_FAILED {
-                return Err(err(format!("mmap: {}", std::io::Error::last_os_error())));
-            }
-            (p.cast::<AtomicU64>(), created)
+            let base =
+                map_and_close(fd, len_bytes, libc::PROT_READ | libc::PROT_WRITE).map_err(err)?;
+            (base, created)
         };
         let ring = Self {
             map: Mapping { base, len_bytes },
@@ -406,12 +429,7 @@ impl<T: Pod> RingView<T> {
                     _ => format!("open: {e}"),
                 }));
             }
-            let mut st: libc::stat = std::mem::zeroed();
-            if libc::fstat(fd, &mut st) != 0 {
-                let e = std::io::Error::last_os_error();
-                libc::close(fd);
-                return Err(err(format!("fstat: {e}")));
-            }
+            let st = stat_or_close(fd).map_err(err)?;
             let refuse = if st.st_mode & 0o022 != 0 {
                 Some(format!(
                     "is writable by others than its owner (mode {:o}): refusing it",
@@ -438,19 +456,7 @@ impl<T: Pod> RingView<T> {
                 libc::close(fd);
                 return Err(err(format!("exists and {reason}")));
             }
-            let p = libc::mmap(
-                std::ptr::null_mut(),
-                len_bytes,
-                libc::PROT_READ,
-                libc::MAP_SHARED,
-                fd,
-                0,
-            );
-            libc::close(fd);
-            if p == libc::MAP_FAILED {
-                return Err(err(format!("mmap: {}", std::io::Error::last_os_error())));
-            }
-            p.cast::<AtomicU64>()
+            map_and_close(fd, len_bytes, libc::PROT_READ).map_err(err)?
         };
         let ring = ShmRing::<T> {
             map: Mapping { base, len_bytes },

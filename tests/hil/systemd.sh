@@ -3,7 +3,8 @@
 # what it saw under $KEEL_OUT for tests/tests/systemd_vm.rs to judge; it judges nothing itself
 # and goes on after a step that went wrong, so that the test names what failed:
 #   facts.txt      one line per observation: `NAME VALUE...` (times: seconds of CLOCK_MONOTONIC)
-#   stat-NAME.jsonl  `keel stat --json` (every 0.1 s) across each kill
+#   stat-NAME.jsonl  `keel stat --json` (every 0.1 s) across each kill; stat-monitor.jsonl
+#                    as a member of group keel
 #   journal.txt    journalctl -o short-monotonic of the keel units (systemd's lines included)
 #   status-NAME.txt  systemctl status after each step
 # The robot is simulated (keel-plant) on the shared-memory bus: the package's robot.toml with
@@ -76,6 +77,12 @@ cfg=/etc/keel/robot.toml
 # plant once took longer, and the hal refused to start.)
 sed -i 's/^interface = "\(can[0-9]*\)"/interface = "shm:\1"/; s/^rate_hz = .*/rate_hz = 200.0/' "$cfg"
 sed -i 's/^\[hal\]$/[hal]\nstartup_reply_timeout_ms = 500.0/' "$cfg"
+# (The plant's stance legs follow the CoM by inverse kinematics, faster than motors and past
+# their limits in a fall: its readings are reported, not refused, as in every simulated run.
+# The shipped whole-law torque cap stays.)
+sed -i 's/^implausible_positions = .*/implausible_positions = "report"/' "$cfg"
+fact config_implausible "$(grep '^implausible_positions' "$cfg")"
+fact config_torque_cap "$(grep '^torque_cap = ' "$cfg")"
 fact config_buses "$(grep -c '^interface = "shm:' "$cfg")"
 fact config_rates "$(grep '^rate_hz' "$cfg" | tr '\n' ' ')"
 fact systemd_version "$(systemctl --version | head -1)"
@@ -129,6 +136,22 @@ for u in keel-hal keel-controller keel-plant; do
         fact "${u}_thread" "$(cat "$t/comm" | tr ' ' _)" "$(sed 's/.*) //' "$t/stat" | awk '{ print $39, $38 }')" "$(chrt -p "${t##*/}" | tr '\n' ' ')"
     done
 done
+
+# --- Who may read and who may command: a monitoring account in group keel, and one outside it.
+useradd --system --no-create-home --groups keel keelmon
+useradd --system --no-create-home stranger
+fact ring_mode "$(stat -c '%a %U %G' /dev/shm/keel_*_ring_telemetry)"
+as() { # USER COMMAND...
+    u=$1
+    shift
+    setpriv --reuid="$u" --regid="$u" --init-groups env HOME=/tmp "$@"
+}
+as keelmon keel stat --json --count 2 --interval 0.3 --config "$cfg" >"$out/stat-monitor.jsonl" 2>"$out/stat-monitor.err"
+fact monitor_stat_rc $?
+as stranger keel stat --json --count 2 --interval 0.3 --config "$cfg" >/dev/null 2>"$out/stat-stranger.err"
+fact stranger_stat_rc $?
+as keelmon keel teleop --vx 0.1 --for 0.3 >/dev/null 2>"$out/teleop-monitor.err"
+fact monitor_teleop_rc $?
 
 # Kills the main process of UNIT with SIGNAL on a fresh robot, waits for systemd to have a new
 # one active, and records: NAME [kill, new process started, active, NRestarts],

@@ -217,6 +217,32 @@ pub fn spawn_teleop_sim(instance: &str) -> std::process::Child {
         .expect("start keel sim")
 }
 
+/// A `keel sim --lockstep` of 3600 simulated seconds, long enough to outlast any test that
+/// attaches to it however fast lockstep runs; killed (and waited for) when dropped.
+pub struct EndlessSim(std::process::Child);
+
+impl EndlessSim {
+    /// Starts it on `instance`, its output discarded.
+    pub fn start(instance: &str) -> Self {
+        Self(
+            keel()
+                .args(["sim", "--lockstep", "--duration", "3600", "--json"])
+                .args(["--instance", instance])
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .expect("start keel sim"),
+        )
+    }
+}
+
+impl Drop for EndlessSim {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// Writes a scenario text to a temp file and returns its path.
 pub fn scenario_text(tag: &str, text: &str) -> PathBuf {
     let p = std::env::temp_dir().join(format!("keel-scenario-{}.toml", unique_instance(tag)));

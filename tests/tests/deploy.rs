@@ -106,12 +106,20 @@ fn daemon_units_are_notify_services_with_a_watchdog_and_only_two_capabilities() 
 }
 
 #[test]
-fn the_shipped_robot_config_requires_real_time_and_the_embedded_one_does_not() {
+fn the_shipped_robot_config_requires_real_time_and_strict_safety_and_the_embedded_one_does_not() {
+    use keel_hal::config::{ImplausiblePositions, TorqueCap};
     let text = std::fs::read_to_string(root().join("config/robot-example.toml")).unwrap();
     let robot = keel_robot::RobotConfig::from_toml(&text, "robot-example.toml").unwrap();
     let hal = keel_hal::config::HalConfig::from_robot(&robot).unwrap();
     let ctl = keel_controller::balance::BalanceParams::from_robot(&robot).unwrap();
     assert!(hal.realtime.required && ctl.realtime.required);
+    // A real robot's legs obey their motors: jumps are faults, the cap covers the whole law.
+    assert_eq!(hal.implausible_positions, ImplausiblePositions::Refuse);
+    assert_eq!(hal.torque_cap, TorqueCap::WholeLaw);
+    let sim_hal =
+        keel_hal::config::HalConfig::from_robot(&keel_robot::RobotConfig::reference()).unwrap();
+    assert_eq!(sim_hal.implausible_positions, ImplausiblePositions::Report);
+    assert_eq!(sim_hal.torque_cap, TorqueCap::FeedForward);
     assert!(robot.buses.iter().all(|b| b.interface.starts_with("can")));
     let sim = keel_robot::RobotConfig::reference();
     assert!(

@@ -23,15 +23,7 @@ fn a_websocket_client_receives_messages_on_every_advertised_channel() {
     let instance = keel_tests::unique_instance("fox");
     // Long enough to outlast the test however fast lockstep runs (at its 27x real time, 600 s of
     // simulated time pass in about 22 s, less than the 30 s this test may wait); killed at the end.
-    let _sim = Kill(
-        keel_tests::keel()
-            .args(["sim", "--lockstep", "--duration", "3600", "--json"])
-            .args(["--instance", &instance])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("keel sim"),
-    );
+    let _sim = keel_tests::EndlessSim::start(&instance);
     let mut server = keel_tests::keel()
         .args(["foxglove", "--instance", &instance, "--port", "0", "--json"])
         .args(["-D", "60s"])

@@ -15,6 +15,7 @@
 //! - `kill -9` of the hal: systemd restarts it, the controller (not restarted) reports the hal
 //!   lost, and a hal answers again (and a controller's restart leaves the hal running);
 //! - `kill -9` of the controller with `on_controller_loss = "hold"`: the hal held meanwhile;
+//! - a member of group keel reads the telemetry rings and cannot command; others read nothing;
 //! - the journal holds the lines of each of those events, one per occurrence (no trip twice),
 //!   and systemd's watchdog fired for the stopped controller only (not on a clean stop);
 //! - when the robot stood at a kill: the restarted controller balances it again, and with hold
@@ -194,6 +195,12 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
     let o = out.display();
 
     assert_eq!(facts.get("config_buses"), "4", "{o}");
+    // The shipped config's whole-law torque cap is what the units run with here.
+    assert_eq!(
+        facts.get("config_torque_cap"),
+        "torque_cap = \"whole_law\"",
+        "{o}"
+    );
     assert!(facts.get("keel_user").starts_with("keel:"), "{o}");
 
     // READY gates `active`.
@@ -272,6 +279,46 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
             .iter()
             .any(|t| t.split_whitespace().take(3).collect::<Vec<_>>()[1..] == ["1", "85"]),
         "keel-plant: not at SCHED_FIFO 85: {threads:?}"
+    );
+
+    // Shared memory: the rings are the keel user's to write and its group's to read; a member
+    // of the group reads the telemetry (not the iceoryx2 boards) and cannot command; anyone
+    // else reads nothing.
+    assert_eq!(facts.get("ring_mode"), "640 keel keel", "{o}");
+    let err = |f: &str| std::fs::read_to_string(out.join(f)).unwrap_or_default();
+    assert_eq!(
+        facts.get("monitor_stat_rc"),
+        "0",
+        "keel stat as a member of group keel: {}",
+        err("stat-monitor.err")
+    );
+    let monitor = stat(&out.join("stat-monitor.jsonl"));
+    let last = monitor
+        .last()
+        .expect("keel stat as a member of group keel printed nothing");
+    assert!(
+        last["controller"]["rate_hz"].as_f64().unwrap_or(0.0) > 0.0,
+        "{last}"
+    );
+    assert!(
+        last["joints"].is_null() && last["boards"].is_string(),
+        "{last}"
+    );
+    assert_ne!(
+        facts.get("stranger_stat_rc"),
+        "0",
+        "a user outside group keel read the telemetry"
+    );
+    assert!(
+        err("stat-stranger.err").contains("Permission denied"),
+        "{}",
+        err("stat-stranger.err")
+    );
+    assert_ne!(
+        facts.get("monitor_teleop_rc"),
+        "0",
+        "a member of group keel sent velocity commands: {}",
+        err("teleop-monitor.err")
     );
 
     // Each kill: [kill time, new process started, new process active, NRestarts].

@@ -5,7 +5,6 @@
 //! `keel sim`, `keel stat` and `keel latency --attach`.
 
 use serde_json::Value;
-use std::process::{Child, Stdio};
 
 fn json_of(args: &[&str]) -> Value {
     let out = keel_tests::keel().args(args).output().expect("keel runs");
@@ -147,28 +146,12 @@ fn latency_measures_both_transports_beside_their_references() {
     assert!(t[0]["reference"].is_object(), "{r}");
 }
 
-struct Kill(Child);
-impl Drop for Kill {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn stat_and_latency_attach_to_a_running_simulation() {
     let _lock = keel_tests::lockstep_lock();
     let instance = keel_tests::unique_instance("stat");
     // Long enough to outlast the test however fast lockstep runs; killed at the end.
-    let _sim = Kill(
-        keel_tests::keel()
-            .args(["sim", "--lockstep", "--duration", "3600", "--json"])
-            .args(["--instance", &instance])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _sim = keel_tests::EndlessSim::start(&instance);
     let out = keel_tests::keel()
         .args([
             "stat",
@@ -267,15 +250,7 @@ fn a_monitor_of_the_service_group_reads_the_telemetry_and_nobody_else_can() {
     }
     let _lock = keel_tests::lockstep_lock();
     let instance = keel_tests::unique_instance("group");
-    let _sim = Kill(
-        keel_tests::keel()
-            .args(["sim", "--lockstep", "--duration", "3600", "--json"])
-            .args(["--instance", &instance])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _sim = keel_tests::EndlessSim::start(&instance);
     // The daemons run as root, so root's group (0) is the service group here.
     let dir = std::env::temp_dir().join(format!("keel-monitor-{instance}"));
     std::fs::create_dir_all(&dir).unwrap();

@@ -252,3 +252,27 @@ fn walks_a_figure_eight_back_to_the_start_facing_as_it_started() {
     let turn = 2.0 * std::f64::consts::PI;
     closes_the_loop("walk_figure_eight.toml", 47.0, 2.0 * turn, 1.8, 0.0);
 }
+
+#[test]
+fn the_shipped_robot_config_with_its_strict_safety_walks_and_takes_a_push() {
+    // config/robot-example.toml (the package's /etc/keel/robot.toml) refuses implausible
+    // positions and caps the whole MIT law's torque. (Real time is not what this checks: not
+    // required here, so that the test runs without root too.)
+    let shipped =
+        std::fs::read_to_string(keel_tests::workspace().join("config/robot-example.toml")).unwrap();
+    assert!(shipped.contains("implausible_positions = \"refuse\""));
+    assert!(shipped.contains("torque_cap = \"whole_law\""));
+    let cfg = std::env::temp_dir().join(format!("keel-{}.toml", unique_instance("shipped")));
+    std::fs::write(&cfg, shipped.replace("required = true", "required = false")).unwrap();
+    let file = "walk_push_side.toml";
+    let r = sim_scenario(file, 15.0, &["--config", cfg.to_str().unwrap()]);
+    let _ = std::fs::remove_file(&cfg);
+    walked_safely(&r, file);
+    stands_at_the_end(&r, file);
+    // Nothing the hal would refuse on an ordinary walk and push.
+    assert_eq!(r.f64("implausible_replies"), 0.0, "{}", r.report);
+    assert_eq!(r.f64("driver_faults"), 0.0, "{}", r.report);
+    let [x, y] = final_com(&r);
+    assert!((x - 3.3).abs() < 0.3, "x {x}: {}", r.report);
+    assert!(y.abs() < 0.2, "y {y}: {}", r.report);
+}

@@ -74,10 +74,23 @@ pub fn resolve_instance(requested: Option<&str>) -> anyhow::Result<String> {
     }
     match live.as_slice() {
         [one] => Ok(one.clone()),
-        [] => bail!(
-            "no running Keel instance found (no hal publishing under /dev/shm/keel_*); start one \
-             (`keel sim` prints its instance name) or pass --instance"
-        ),
+        [] => {
+            // Instances there but not ours to read: say why instead of "none found".
+            for i in instances_on_disk() {
+                if let Err(e) = RingView::<HalTelemetry>::open(
+                    &i,
+                    svc::HAL_TELEMETRY_RING,
+                    svc::STREAM_CAPACITY,
+                ) && !e.is_not_initialised()
+                {
+                    bail!("instance `{i}` cannot be read by this user: {e}");
+                }
+            }
+            bail!(
+                "no running Keel instance found (no hal publishing under /dev/shm/keel_*); start \
+                 one (`keel sim` prints its instance name) or pass --instance"
+            )
+        }
         many => bail!(
             "several Keel instances are running ({}): pick one with --instance",
             many.join(", ")

@@ -47,6 +47,11 @@ pub struct SimReport {
     pub watchdog_trips: u64,
     /// Times a silent joint made the hal damp every joint.
     pub joint_loss_trips: u64,
+    /// Replies the hal found implausible (a position far outside the limits or a jump no motor
+    /// makes, or a torque beyond the motor's range).
+    pub implausible_replies: u64,
+    /// Times the hal gave up on a driver (disobeying or implausible replies in a row).
+    pub driver_faults: u64,
     /// Send attempts the buses refused (e.g. an interface down).
     pub send_errors: u64,
     /// Bus back-end: "shm" or "socketcan".
@@ -172,6 +177,8 @@ impl SimReport {
             stale_replies: counters.stale_replies,
             watchdog_trips: counters.watchdog_trips,
             joint_loss_trips: counters.joint_loss_trips,
+            implausible_replies: counters.implausible_replies,
+            driver_faults: counters.driver_faults,
             send_errors: counters.send_errors,
             bus: setup.bus_name,
             telemetry_samples: m.n_tel,

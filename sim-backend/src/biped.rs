@@ -102,6 +102,12 @@ pub struct PlantParams {
     /// Bandwidth of the CoM height's response to the stance legs' commanded length, Hz
     /// (default 8: stiff position-controlled legs).
     pub height_bandwidth_hz: f64,
+    /// The robot hangs in a harness, held still where it stands, until a driver takes the first
+    /// command that is not damping (the controller's first balance command); then the harness
+    /// lets go (default false). A real robot is started this way: it does not stand limp while
+    /// its hal starts (seconds on an emulated CPU, where the free robot fell before the
+    /// controller's first tick).
+    pub harness: bool,
 }
 
 impl Default for PlantParams {
@@ -116,6 +122,7 @@ impl Default for PlantParams {
             joint: std::collections::BTreeMap::new(),
             body_yaw_inertia_kg_m2: 2.0,
             height_bandwidth_hz: 8.0,
+            harness: false,
         }
     }
 }

@@ -80,6 +80,9 @@ pub struct Plant {
     last_command: [JointCommandJs; MAX_JOINTS],
     clock: SimClock,
     log: Option<std::io::BufWriter<std::fs::File>>,
+    /// In the harness (`[plant] harness`): the body is held still until a driver takes a
+    /// command that is not damping.
+    held: bool,
 }
 
 impl Plant {
@@ -109,6 +112,7 @@ impl Plant {
             last_command: [JointCommandJs::default(); MAX_JOINTS],
             clock: SimClock::default(),
             log: None,
+            held: params.harness,
         };
         plant.update_shafts();
         Ok(plant)
@@ -143,6 +147,10 @@ impl Plant {
             self.clock.command_frames += 1;
             if let Some(c) = self.drivers[joint].shaft_command() {
                 self.last_command[joint] = self.map.slot(joint).to_joint(&c);
+                if !is_damping(&self.last_command[joint..=joint]) {
+                    // The first balance command: the harness lets go.
+                    self.held = false;
+                }
             }
         }
         if self.log.is_some() {
@@ -187,8 +195,10 @@ impl Plant {
             .map(|s| s.force_at(self.clock.time_s))
             .unwrap_or([0.0, 0.0]);
         // A LIPM error means a non-finite state, which only a broken model produces: the body
-        // then stops moving, and the truth stream shows it.
-        let _ = self.model.step(self.period_s, self.clock.f_ext);
+        // then stops moving, and the truth stream shows it. In the harness it is held still.
+        if !self.held {
+            let _ = self.model.step(self.period_s, self.clock.f_ext);
+        }
         self.clock.periods += 1;
         self.clock.time_s = self.clock.periods as f64 * self.period_s;
         if is_damping(&self.last_command[..self.drivers.len()]) {
@@ -496,5 +506,69 @@ fn run_lockstep(
             ..batch
         });
         let _ = link.done_event.notify();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use keel_hal::mit::{self, MitCommand, Special};
+
+    /// The reference robot, its CoM 2 cm ahead of the ankles (it falls forward if let go),
+    /// with `harness` as given.
+    fn plant(harness: bool) -> Plant {
+        let text = keel_robot::REFERENCE_ROBOT_TOML.replace(
+            "[plant]",
+            &format!("[plant]\ninitial_com_offset_m = [0.02, 0.0]\nharness = {harness}"),
+        );
+        let robot = RobotConfig::from_toml(&text, "test").unwrap();
+        Plant::new(&robot, 0.001, None, None).unwrap()
+    }
+
+    /// Every driver into motor mode, then one command each (damping, or stiff at zero).
+    fn command_all(p: &mut Plant, stiff: bool) {
+        for j in 0..p.drivers.len() {
+            let m = *p.map.slot(j);
+            let _ = p.on_frame(
+                m.bus,
+                &mit::special_frame(m.can_id, Special::EnterMotorMode),
+            );
+            let c = MitCommand {
+                position_rad: m.zero_offset_rad,
+                velocity_rad_s: 0.0,
+                kp_nm_per_rad: if stiff { 50.0 } else { 0.0 },
+                kd_nm_s_per_rad: 1.0,
+                torque_nm: 0.0,
+            };
+            let f = mit::encode_command(m.can_id, &c, &m.ranges).unwrap();
+            let _ = p.on_frame(m.bus, &f);
+        }
+    }
+
+    fn com_x(p: &Plant) -> f64 {
+        p.model.truth().com_m[0]
+    }
+
+    #[test]
+    fn a_robot_in_the_harness_is_held_until_the_first_command_that_is_not_damping() {
+        let mut free = plant(false);
+        let mut held = plant(true);
+        let x0 = com_x(&held);
+        for _ in 0..300 {
+            command_all(&mut free, false);
+            free.step();
+            command_all(&mut held, false);
+            held.step();
+        }
+        // Limp (damped) for 0.3 s: the free robot tips forward, the held one has not moved.
+        assert!(com_x(&free) - x0 > 1e-3, "{} {x0}", com_x(&free));
+        assert_eq!(com_x(&held), x0);
+        // The first balance command lets go: the body moves from then on.
+        command_all(&mut held, true);
+        for _ in 0..300 {
+            held.step();
+        }
+        assert_ne!(com_x(&held), x0);
+        assert!(!held.held);
     }
 }

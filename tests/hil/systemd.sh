@@ -82,6 +82,11 @@ sed -i 's/^\[hal\]$/[hal]\nstartup_reply_timeout_ms = 500.0/' "$cfg"
 # The shipped whole-law torque cap stays.)
 sed -i 's/^implausible_positions = .*/implausible_positions = "report"/' "$cfg"
 fact config_implausible "$(grep '^implausible_positions' "$cfg")"
+# The robot hangs in a harness until the controller's first balance command, as a real robot is
+# started: under TCG the hal takes seconds to be ready, and a free limp robot fell meanwhile, so
+# the controller found it lying down and the kills below had no standing robot to judge.
+sed -i 's/^\[plant\]$/[plant]\nharness = true/' "$cfg"
+fact config_harness "$(grep -c '^harness = true' "$cfg")"
 fact config_torque_cap "$(grep '^torque_cap = ' "$cfg")"
 fact config_buses "$(grep -c '^interface = "shm:' "$cfg")"
 fact config_rates "$(grep '^rate_hz' "$cfg" | tr '\n' ' ')"

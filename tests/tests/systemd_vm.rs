@@ -23,14 +23,12 @@
 //!   on a loaded machine the loops overrun and the robot may fall before any kill; then these
 //!   are not judged, and the test says so.
 //!
-//! `a_restarted_controller_does_not_balance_a_fallen_robot` (ignored, a known limit): a
-//! controller restarted on a robot lying down must report `fault` (`NotStanding`) and command
-//! nothing. It does when the frozen joints show the lean (`tests/tests/restart.rs`); a robot that
-//! fell with its legs in a standing pose it cannot tell from one that stands (one VM run: the
-//! robot fell while the first controller balanced, and the restarted one balanced it).
-//!
-//! Needs root (building the root file system runs debootstrap) and takes the simulation lock.
-//! `KEEL_SYSTEMD_VM_OUT=DIR` judges the outputs of an earlier run instead of running the VM.
+//! `a_restarted_controller_does_not_balance_a_fallen_robot` (in the suite): a controller restarted
+//! on a robot that fell while its joints were damped (a `kill -9` or `kill -STOP` of the
+//! controller) must report `fault` (`NotStanding`) and command nothing. The plant hangs in its
+//! harness until the first balance command, so the robot stands at each kill; one that fell
+//! before the kill, while the first controller balanced, is the known limit (its legs stay in a
+//! standing pose, and only an IMU would tell) and is reported `NOT JUDGED`.
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -195,6 +193,7 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
     let o = out.display();
 
     assert_eq!(facts.get("config_buses"), "4", "{o}");
+    assert_eq!(facts.get("config_harness"), "1", "{o}");
     // The shipped config's whole-law torque cap is what the units run with here.
     assert_eq!(
         facts.get("config_torque_cap"),
@@ -581,19 +580,23 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
 }
 
 #[test]
-#[ignore = "known limit: a robot that fell with its legs in a standing pose (off its feet, or while \
-            the controller balanced) cannot be told from the joints, and a restarted controller \
-            balances it (seen in the VM); the case the joints show is tested in restart.rs"]
 fn a_restarted_controller_does_not_balance_a_fallen_robot() {
     let Some(out) = vm_outputs() else { return };
     let facts = Facts::read(&out.join("facts.txt"));
     let mut judged = 0;
     for name in ["c9", "cstop"] {
         let s = stat(&out.join(format!("stat-{name}.jsonl")));
-        let active = facts.times(name)[2];
-        // Only a robot that lay on the ground when the new controller came up: one that falls
-        // later, while balancing (the emulated CPU's overruns), the controller does not notice
-        // (docs/deploy.md says why).
+        let times = facts.times(name);
+        let (kill, active) = (times[0], times[2]);
+        // A robot that fell while the first controller balanced (the emulated CPU's overruns)
+        // keeps its legs in a standing pose, and no controller can tell that from the joints
+        // (docs/deploy.md: the known limit, which needs an IMU). Judged: a robot that stood at
+        // the kill and fell because its joints were damped, lying down when the new controller
+        // came up.
+        if !stood_at(&s, kill) {
+            eprintln!("NOT JUDGED {name}: the robot had fallen before the kill (the known limit)");
+            continue;
+        }
         if stood_at(&s, active) {
             continue;
         }
@@ -613,6 +616,8 @@ fn a_restarted_controller_does_not_balance_a_fallen_robot() {
         }
     }
     if judged == 0 {
-        eprintln!("NOT JUDGED: the robot stood at every restart");
+        eprintln!(
+            "NOT JUDGED: no robot that stood at its kill lay down when its controller came up"
+        );
     }
 }

@@ -6,9 +6,10 @@
 //! motor's range, or when the position moved further from the reference (the last reply
 //! believed) than the motor's top speed allows in the time between them, plus
 //! [`JUMP_MARGIN_RAD`] for encoder noise and timing. The hal refuses a torque no motor makes;
-//! an implausible position it counts, flags and logs but still passes on (the simulated plant
-//! moves joints that way, docs/safety.md says why), and [`Supervisor::believe`] makes it the
-//! new reference so that one jump is counted once.
+//! an implausible position it counts, flags and logs, and then refuses it too with `[hal]
+//! implausible_positions = "refuse"`, or (the default, `report`) still passes it on (the
+//! simulated plant moves joints that way, docs/safety.md says why), [`Supervisor::believe`]
+//! making it the new reference so that one jump is counted once.
 //!
 //! **Obedience.** A driver in motor mode produces the torque of its MIT law; one that left
 //! motor mode (a stray "exit motor mode" frame, a reset) replies with near-zero torque whatever

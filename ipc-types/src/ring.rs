@@ -65,10 +65,18 @@ pub struct RingError {
 /// The reason a [`RingView`] gives for a ring whose writer has not written its header yet.
 const NOT_INITIALISED: &str = "is not initialised yet (its writer is starting): try again";
 
+/// The reason a [`RingView`] gives for a ring that does not exist.
+const MISSING: &str = "does not exist (is the daemon that writes it running?)";
+
 impl RingError {
-    /// Whether the ring exists but its writer is still writing its header (worth a retry).
+    /// Whether the ring exists but its writer is still creating it (worth a retry).
     pub fn is_not_initialised(&self) -> bool {
         self.reason == NOT_INITIALISED
+    }
+
+    /// Whether the ring does not exist (yet: its writer may not have started).
+    pub fn is_missing(&self) -> bool {
+        self.reason == MISSING
     }
 }
 
@@ -341,7 +349,10 @@ impl<T: Pod> ShmRing<T> {
 
     /// A reader positioned at the newest end: it sees samples pushed from now on.
     pub fn into_reader(self) -> RingReader<T> {
-        let next = self.write_index().load(Ordering::Acquire);
+        // (Relaxed loads, each followed by an acquire fence where ordering matters: a reader may
+        // map the ring read-only, and only relaxed atomic loads are sound on read-only memory.)
+        let next = self.write_index().load(Ordering::Relaxed);
+        fence(Ordering::Acquire);
         RingReader { ring: self, next }
     }
 }
@@ -355,7 +366,8 @@ impl<T: Pod> RingReader<T> {
     /// The next sample, if any. allocates: no, blocks: no.
     pub fn pop(&mut self) -> Pop<T> {
         let r = &self.ring;
-        let written = r.write_index().load(Ordering::Acquire);
+        let written = r.write_index().load(Ordering::Relaxed);
+        fence(Ordering::Acquire);
         if self.next >= written {
             return Pop::Empty;
         }
@@ -366,7 +378,8 @@ impl<T: Pod> RingReader<T> {
         }
         let s = r.slot(self.next);
         let want = 2 * self.next + 2;
-        let before = r.word(s).load(Ordering::Acquire);
+        let before = r.word(s).load(Ordering::Relaxed);
+        fence(Ordering::Acquire);
         if before < want {
             return Pop::Empty; // claimed but still being written
         }
@@ -420,9 +433,7 @@ impl<T: Pod> RingView<T> {
             if fd < 0 {
                 let e = std::io::Error::last_os_error();
                 return Err(err(match e.kind() {
-                    std::io::ErrorKind::NotFound => {
-                        "does not exist (is the daemon that writes it running?)".to_string()
-                    }
+                    std::io::ErrorKind::NotFound => MISSING.to_string(),
                     std::io::ErrorKind::PermissionDenied => format!(
                         "open: {e}: the ring is readable by its owner and its owner's group only (docs/deploy.md, Shared-memory permissions)"
                     ),
@@ -444,6 +455,10 @@ impl<T: Pod> RingView<T> {
                     st.st_gid,
                     st.st_mode & 0o777
                 ))
+            } else if st.st_size == 0 {
+                // Its writer created it and has not sized it yet.
+                libc::close(fd);
+                return Err(err(NOT_INITIALISED.to_string()));
             } else if (st.st_size as usize) < len_bytes {
                 Some(format!(
                     "is {} bytes, a ring of this layout needs {len_bytes}: cut short, or from another version",
@@ -465,7 +480,7 @@ impl<T: Pod> RingView<T> {
             _t: PhantomData,
         };
         for (i, want) in header::<T>(slot_words, capacity) {
-            let have = ring.word(i).load(Ordering::Acquire);
+            let have = ring.word(i).load(Ordering::Relaxed);
             if have == 0 {
                 return Err(err(NOT_INITIALISED.to_string()));
             }
@@ -475,6 +490,7 @@ impl<T: Pod> RingView<T> {
                 )));
             }
         }
+        fence(Ordering::Acquire);
         Ok(Self {
             reader: ring.into_reader(),
         })

@@ -194,6 +194,12 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
 
     assert_eq!(facts.get("config_buses"), "4", "{o}");
     assert_eq!(facts.get("config_harness"), "1", "{o}");
+    // Its robot is the simulated plant: positions reported, not refused (docs/safety.md).
+    assert_eq!(
+        facts.get("config_implausible"),
+        "implausible_positions = \"report\"",
+        "{o}"
+    );
     // The shipped config's whole-law torque cap is what the units run with here.
     assert_eq!(
         facts.get("config_torque_cap"),
@@ -313,10 +319,9 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
         "{}",
         err("stat-stranger.err")
     );
-    assert_ne!(
-        facts.get("monitor_teleop_rc"),
-        "0",
-        "a member of group keel sent velocity commands: {}",
+    assert!(
+        facts.get("monitor_teleop_rc") != "0" && err("teleop-monitor.err").contains("iceoryx2"),
+        "a member of group keel sent velocity commands, or failed for another reason: {}",
         err("teleop-monitor.err")
     );
 

@@ -320,10 +320,10 @@ fn a_monitor_of_the_service_group_reads_the_telemetry_and_nobody_else_can() {
             "0.5",
         ],
     );
+    let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success(),
-        "a monitor of the group sent velocity commands: {}",
-        String::from_utf8_lossy(&out.stderr)
+        !out.status.success() && stderr.contains("iceoryx2"),
+        "a monitor of the group sent velocity commands, or failed for another reason: {stderr}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -151,8 +151,10 @@ enum Source<T: ipc_types::ring::Pod> {
     Own(RingReader<T>),
 }
 
-/// How long [`Stream::open`] waits for a ring's writer to finish its header.
+/// How long [`Stream::open`] waits for a ring's writer to finish creating it.
 const WAIT_HEADER: Duration = Duration::from_millis(500);
+/// How long [`Stream::open`] waits for a missing ring it may not create.
+const WAIT_MISSING: Duration = Duration::from_secs(5);
 
 /// What a reader takes from a ring, and what it lost by falling a whole ring behind.
 pub struct Stream<T: ipc_types::ring::Pod> {
@@ -178,6 +180,11 @@ impl<T: ipc_types::ring::Pod> Stream<T> {
                 Ok(v) => break Source::View(v),
                 Err(e) if e.is_not_initialised() && t0.elapsed() < WAIT_HEADER => {
                     std::thread::sleep(Duration::from_millis(5));
+                }
+                // Not created here: wait a while for the daemon that writes it (a controller
+                // still starting behind a hal that runs).
+                Err(e) if e.is_missing() && t0.elapsed() < WAIT_MISSING => {
+                    std::thread::sleep(Duration::from_millis(20));
                 }
                 Err(e) => return Err(e.into()),
             }
@@ -283,7 +290,13 @@ impl Attached {
                 Stream::open(instance, &svc::can_bus_frames(&b), RX_BUFFER_FRAMES, own)?,
             ));
         }
-        let boards = Boards::open(instance).map_err(|e| e.to_string());
+        // Only the service user opens the boards: another user would create iceoryx2 node
+        // files as itself, which the daemons then refuse.
+        let boards = if own {
+            Boards::open(instance).map_err(|e| e.to_string())
+        } else {
+            Err("iceoryx2 0.10 makes its services the service user's alone: run as that user for the joint boards".to_string())
+        };
         match &boards {
             // The service user itself: the boards are there to open.
             Err(e) if own => bail!("{e}"),

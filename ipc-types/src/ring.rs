@@ -117,16 +117,48 @@ pub struct RingReader<T: Pod> {
     next: u64,
 }
 
-/// Words per slot and bytes of the whole file for a ring of `capacity` samples of `T`.
-fn layout<T: Pod>(capacity: usize) -> Result<(usize, usize), String> {
-    let size = std::mem::size_of::<T>();
-    if size > MAX_SAMPLE_BYTES || capacity == 0 {
-        return Err(format!(
-            "sample of {size} bytes or capacity {capacity} unsupported"
-        ));
+/// A ring file's path and layout, before it is opened.
+struct RingFile {
+    path: String,
+    cpath: std::ffi::CString,
+    /// Words per slot (sequence word and sample).
+    slot_words: usize,
+    /// Bytes of the whole file.
+    len_bytes: usize,
+}
+
+impl RingFile {
+    /// Ring `name` of `instance` with room for `capacity` samples of `T`.
+    fn of<T: Pod>(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
+        let path = ring_path(instance, name);
+        let size = std::mem::size_of::<T>();
+        let cpath = std::ffi::CString::new(path.clone());
+        let fail = |reason: String| RingError {
+            path: path.clone(),
+            reason,
+        };
+        if size > MAX_SAMPLE_BYTES || capacity == 0 {
+            return Err(fail(format!(
+                "sample of {size} bytes or capacity {capacity} unsupported"
+            )));
+        }
+        let cpath = cpath.map_err(|e| fail(e.to_string()))?;
+        let slot_words = 1 + size.div_ceil(8);
+        Ok(Self {
+            path,
+            cpath,
+            slot_words,
+            len_bytes: 8 * (HEADER_WORDS + slot_words * capacity),
+        })
     }
-    let slot_words = 1 + size.div_ceil(8);
-    Ok((slot_words, 8 * (HEADER_WORDS + slot_words * capacity)))
+
+    /// An error opening this file.
+    fn err(&self, reason: String) -> RingError {
+        RingError {
+            path: self.path.clone(),
+            reason,
+        }
+    }
 }
 
 /// The header words a ring of `T` records: magic, slot words, capacity, (word 3: the write
@@ -225,13 +257,9 @@ impl<T: Pod> ShmRing<T> {
     /// full size (a file pre-created by another user, or cut short, is refused, so it can
     /// neither feed a daemon samples nor crash it by being truncated).
     pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
-        let path = ring_path(instance, name);
-        let err = |reason: String| RingError {
-            path: path.clone(),
-            reason,
-        };
-        let (slot_words, len_bytes) = layout::<T>(capacity).map_err(err)?;
-        let cpath = std::ffi::CString::new(path.clone()).map_err(|e| err(e.to_string()))?;
+        let file = RingFile::of::<T>(instance, name, capacity)?;
+        let err = |reason: String| file.err(reason);
+        let (slot_words, len_bytes, cpath) = (file.slot_words, file.len_bytes, &file.cpath);
         let flags = libc::O_RDWR | libc::O_CLOEXEC | libc::O_NOFOLLOW;
         // SAFETY: plain syscalls on a path we own; the mapping is checked before use.
         let (base, created) = unsafe {
@@ -417,13 +445,9 @@ impl<T: Pod> RingView<T> {
     /// its owner alone; one owned by another user is read only when it is shared with one of this
     /// process's groups and with nobody else (so a stranger's file cannot pass for a daemon's).
     pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
-        let path = ring_path(instance, name);
-        let err = |reason: String| RingError {
-            path: path.clone(),
-            reason,
-        };
-        let (slot_words, len_bytes) = layout::<T>(capacity).map_err(err)?;
-        let cpath = std::ffi::CString::new(path.clone()).map_err(|e| err(e.to_string()))?;
+        let file = RingFile::of::<T>(instance, name, capacity)?;
+        let err = |reason: String| file.err(reason);
+        let (slot_words, len_bytes, cpath) = (file.slot_words, file.len_bytes, &file.cpath);
         // SAFETY: plain syscalls; the read-only mapping is checked before use.
         let base = unsafe {
             let fd = libc::open(

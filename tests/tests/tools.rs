@@ -146,6 +146,20 @@ fn latency_measures_both_transports_beside_their_references() {
     assert!(t[0]["reference"].is_object(), "{r}");
 }
 
+/// `keel stat` of `instance`: two JSON views, 0.3 s apart.
+fn stat_twice(instance: &str) -> [&str; 8] {
+    [
+        "stat",
+        "--instance",
+        instance,
+        "--count",
+        "2",
+        "--interval",
+        "0.3",
+        "--json",
+    ]
+}
+
 #[test]
 fn stat_and_latency_attach_to_a_running_simulation() {
     let _lock = keel_tests::lockstep_lock();
@@ -153,16 +167,7 @@ fn stat_and_latency_attach_to_a_running_simulation() {
     // Long enough to outlast the test however fast lockstep runs; killed at the end.
     let _sim = keel_tests::EndlessSim::start(&instance);
     let out = keel_tests::keel()
-        .args([
-            "stat",
-            "--instance",
-            &instance,
-            "--count",
-            "2",
-            "--interval",
-            "0.3",
-            "--json",
-        ])
+        .args(stat_twice(&instance))
         .output()
         .unwrap();
     assert!(
@@ -260,16 +265,7 @@ fn a_monitor_of_the_service_group_reads_the_telemetry_and_nobody_else_can() {
     for p in [&dir, &exe] {
         std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).unwrap();
     }
-    let stat = [
-        "stat",
-        "--instance",
-        &instance,
-        "--count",
-        "2",
-        "--interval",
-        "0.3",
-        "--json",
-    ];
+    let stat = stat_twice(&instance);
 
     let out = keel_as(&exe, 0, &stat);
     let stderr = String::from_utf8_lossy(&out.stderr);

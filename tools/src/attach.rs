@@ -33,24 +33,30 @@ pub fn instances_on_disk() -> Vec<String> {
     out
 }
 
-/// Whether `instance`'s hal publishes: a hal-telemetry sample arrives within `within`.
-pub fn is_live(instance: &str, within: Duration) -> bool {
+/// Whether `instance`'s hal publishes: a hal-telemetry sample arrives within `within`. A ring
+/// that is missing or still being created is not live; one this user may not read (another
+/// user's, outside its group; or not a ring of this version) is an error saying why.
+fn liveness(instance: &str, within: Duration) -> Result<bool, ipc_types::ring::RingError> {
     if !ring_exists(instance, svc::HAL_TELEMETRY_RING) {
-        return false;
+        return Ok(false);
     }
-    let Ok(mut r) =
-        RingView::<HalTelemetry>::open(instance, svc::HAL_TELEMETRY_RING, svc::STREAM_CAPACITY)
-    else {
-        return false;
+    let mut r = match RingView::<HalTelemetry>::open(
+        instance,
+        svc::HAL_TELEMETRY_RING,
+        svc::STREAM_CAPACITY,
+    ) {
+        Ok(r) => r,
+        Err(e) if e.is_not_initialised() || e.is_missing() => return Ok(false),
+        Err(e) => return Err(e),
     };
     let t0 = Instant::now();
     while t0.elapsed() < within {
         if matches!(r.pop(), Pop::Sample(_)) {
-            return true;
+            return Ok(true);
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    false
+    Ok(false)
 }
 
 /// Whether ring `name` of `instance` exists (opening a ring creates it, so look first).
@@ -65,10 +71,17 @@ pub fn resolve_instance(requested: Option<&str>) -> anyhow::Result<String> {
         svc::iceoryx_config(i)?;
         return Ok(i.to_string());
     }
-    let live: Vec<String> = instances_on_disk()
-        .into_iter()
-        .filter(|i| is_live(i, Duration::from_millis(300)))
-        .collect();
+    let mut live = Vec::new();
+    let mut unreadable = None;
+    for i in instances_on_disk() {
+        match liveness(&i, Duration::from_millis(300)) {
+            Ok(true) => live.push(i),
+            Ok(false) => {}
+            Err(e) => {
+                unreadable.get_or_insert((i, e));
+            }
+        }
+    }
     if live.iter().any(|i| i == svc::DEFAULT_INSTANCE) {
         return Ok(svc::DEFAULT_INSTANCE.to_string());
     }
@@ -76,15 +89,8 @@ pub fn resolve_instance(requested: Option<&str>) -> anyhow::Result<String> {
         [one] => Ok(one.clone()),
         [] => {
             // Instances there but not ours to read: say why instead of "none found".
-            for i in instances_on_disk() {
-                if let Err(e) = RingView::<HalTelemetry>::open(
-                    &i,
-                    svc::HAL_TELEMETRY_RING,
-                    svc::STREAM_CAPACITY,
-                ) && !e.is_not_initialised()
-                {
-                    bail!("instance `{i}` cannot be read by this user: {e}");
-                }
+            if let Some((i, e)) = unreadable {
+                bail!("instance `{i}` cannot be read by this user: {e}");
             }
             bail!(
                 "no running Keel instance found (no hal publishing under /dev/shm/keel_*); start \
@@ -101,18 +107,10 @@ pub fn resolve_instance(requested: Option<&str>) -> anyhow::Result<String> {
 /// Waits until `instance`'s hal publishes, up to `timeout`.
 pub fn wait_live(instance: &str, timeout: Duration) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    while !is_live(instance, Duration::from_millis(200)) {
-        if ring_exists(instance, svc::HAL_TELEMETRY_RING) {
-            // There, but not ours to read (another user's, outside its group): say so now.
-            match RingView::<HalTelemetry>::open(
-                instance,
-                svc::HAL_TELEMETRY_RING,
-                svc::STREAM_CAPACITY,
-            ) {
-                Err(e) if !e.is_not_initialised() => bail!("instance `{instance}`: {e}"),
-                _ => {}
-            }
-        }
+    // There, but not ours to read (another user's, outside its group): said at once.
+    while !liveness(instance, Duration::from_millis(200))
+        .map_err(|e| anyhow::anyhow!("instance `{instance}`: {e}"))?
+    {
         if t0.elapsed() > timeout {
             bail!(
                 "instance `{instance}` is not running (its hal published nothing for {:.0} s); running: [{}]",

@@ -6,7 +6,7 @@
 use ipc_types::ring::{Pop, RingReader, ShmRing};
 use ipc_types::services as svc;
 use ipc_types::{ControllerMode, ControllerTelemetry, FaultCode};
-use keel_daemon::supervisor::{RateLimit, Watch};
+use keel_daemon::supervisor::{EventLog, Level, Watch};
 use std::time::{Duration, Instant};
 
 /// Overruns within [`BURST_WINDOW`] that make a burst worth a line.
@@ -32,7 +32,7 @@ pub struct ControllerWatch {
     ring: Option<RingReader<ControllerTelemetry>>,
     last: Option<ControllerTelemetry>,
     window: (Instant, u64),
-    limits: [RateLimit; KINDS],
+    events: EventLog,
 }
 
 impl ControllerWatch {
@@ -44,23 +44,13 @@ impl ControllerWatch {
             ring: None,
             last: None,
             window: (Instant::now(), 0),
-            limits: std::array::from_fn(|_| RateLimit::new(5, Duration::from_secs(10))),
+            events: EventLog::new("controller", KINDS),
         }
     }
 
     fn log(&mut self, kind: Kind, warn: bool, line: impl FnOnce() -> String) {
-        if let Some(suppressed) = self.limits[kind as usize].admit(Instant::now()) {
-            let more = if suppressed > 0 {
-                format!(" ({suppressed} similar lines suppressed)")
-            } else {
-                String::new()
-            };
-            if warn {
-                tracing::warn!("controller: {}{more}", line());
-            } else {
-                tracing::info!("controller: {}{more}", line());
-            }
-        }
+        let level = if warn { Level::Warn } else { Level::Info };
+        self.events.log(kind as usize, level, line);
     }
 
     /// Logs what changed from `prev` to `now` (consecutive telemetry samples).
@@ -161,6 +151,10 @@ impl Watch for ControllerWatch {
         }
     }
 
+    fn events(&mut self) -> &mut EventLog {
+        &mut self.events
+    }
+
     fn status(&mut self) -> String {
         let Some(t) = self.last else {
             return "starting".into();
@@ -190,7 +184,7 @@ mod tests {
     #[test]
     fn mode_changes_are_noticed_once_per_occurrence() {
         let mut w = ControllerWatch::new("unused", 50);
-        let count = |w: &ControllerWatch, k: Kind| w.limits[k as usize].lines_in_window();
+        let count = |w: &ControllerWatch, k: Kind| w.events.limits()[k as usize].lines_in_window();
         w.compare(
             &tel(ControllerMode::Balancing),
             &tel(ControllerMode::HalLost),

@@ -5,9 +5,8 @@
 
 use ipc_types::services as svc;
 use ipc_types::{HalCounters, JointStateSample, JointStatus, MAX_JOINTS, hal_flags, joint_flags};
-use keel_daemon::supervisor::{RateLimit, Watch};
+use keel_daemon::supervisor::{EventLog, Level, Watch};
 use keel_robot::RobotConfig;
-use std::time::{Duration, Instant};
 
 /// One line per change of a joint's or the hal's condition.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,7 +43,7 @@ pub struct HalWatch {
     silent_polls: [u8; MAX_JOINTS],
     /// Joints reported as not answering (until they answer again).
     reported: [bool; MAX_JOINTS],
-    limits: [RateLimit; KINDS],
+    events: EventLog,
 }
 
 impl HalWatch {
@@ -67,24 +66,16 @@ impl HalWatch {
             last: None,
             silent_polls: [0; MAX_JOINTS],
             reported: [false; MAX_JOINTS],
-            limits: std::array::from_fn(|_| RateLimit::new(5, Duration::from_secs(10))),
+            events: EventLog::new("hal", KINDS),
         }
     }
 
     fn log(&mut self, kind: Kind, line: impl FnOnce() -> String) {
-        if let Some(suppressed) = self.limits[kind as usize].admit(Instant::now()) {
-            let more = if suppressed > 0 {
-                format!(" ({suppressed} similar lines suppressed)")
-            } else {
-                String::new()
-            };
-            match kind {
-                Kind::Resumed | Kind::JointsBack | Kind::Answers => {
-                    tracing::info!("hal: {}{more}", line())
-                }
-                _ => tracing::warn!("hal: {}{more}", line()),
-            }
-        }
+        let level = match kind {
+            Kind::Resumed | Kind::JointsBack | Kind::Answers => Level::Info,
+            _ => Level::Warn,
+        };
+        self.events.log(kind as usize, level, line);
     }
 
     /// Logs what changed from `prev` to `now`.
@@ -265,6 +256,10 @@ impl Watch for HalWatch {
         self.last = Some(now);
     }
 
+    fn events(&mut self) -> &mut EventLog {
+        &mut self.events
+    }
+
     fn status(&mut self) -> String {
         let Some(s) = self.last else {
             return "starting".into();
@@ -314,7 +309,7 @@ mod tests {
         b.joints[3].status = JointStatus::Stale as u8;
         w.compare(&a, &b);
         assert_eq!(
-            w.limits[Kind::Silent as usize].lines_in_window(),
+            w.events.limits()[Kind::Silent as usize].lines_in_window(),
             0,
             "one late reply is not a silent motor"
         );
@@ -322,7 +317,12 @@ mod tests {
         b2.header.seq = 3;
         w.compare(&b, &b2);
         let b = b2;
-        let admitted: Vec<u32> = w.limits.iter().map(|l| l.lines_in_window()).collect();
+        let admitted: Vec<u32> = w
+            .events
+            .limits()
+            .iter()
+            .map(|l| l.lines_in_window())
+            .collect();
         assert_eq!(admitted[Kind::Watchdog as usize], 1);
         assert_eq!(admitted[Kind::Silent as usize], 1);
         assert_eq!(admitted[Kind::Resumed as usize], 0);
@@ -330,7 +330,12 @@ mod tests {
         let mut c = b;
         c.header.seq = 4;
         w.compare(&b, &c);
-        let again: Vec<u32> = w.limits.iter().map(|l| l.lines_in_window()).collect();
+        let again: Vec<u32> = w
+            .events
+            .limits()
+            .iter()
+            .map(|l| l.lines_in_window())
+            .collect();
         assert_eq!(admitted, again);
     }
 }

@@ -8,7 +8,8 @@
 //!   or a faulted bus stops the pings, and systemd's `WatchdogSec=` restarts the daemon),
 //!   `STATUS=` with the loop's counters, `STOPPING=1` on the way down;
 //! - log lines for safety events, which the daemon's `watch` closure finds by comparing
-//!   counters and flags between polls: each occurrence once, rate-limited ([`RateLimit`]).
+//!   counters and flags between polls: each occurrence once, rate-limited ([`EventLog`]), and
+//!   what the rate limit held back is written when its window ends.
 //!
 //! Nothing here runs on, or waits for, the tick thread.
 
@@ -60,8 +61,18 @@ impl Health {
     }
 }
 
-/// Each event kind at most `burst` times per `window`; the suppressed ones are counted and
-/// summed up in the next line that passes.
+/// How a line is logged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    /// A condition cleared (commands arrive again, a joint answers again).
+    Info,
+    /// A safety event.
+    Warn,
+}
+
+/// Each event kind at most `burst` times per `window`. A suppressed line is not lost: the
+/// latest one is held back, and when its window ends (or the daemon stops) it is logged with
+/// the number of lines it stands for, so the journal's last word on every kind is the truth.
 #[derive(Debug, Clone)]
 pub struct RateLimit {
     burst: u32,
@@ -69,6 +80,7 @@ pub struct RateLimit {
     window_start: Option<Instant>,
     in_window: u32,
     suppressed: u64,
+    held: Option<(Level, String)>,
 }
 
 impl RateLimit {
@@ -80,6 +92,7 @@ impl RateLimit {
             window_start: None,
             in_window: 0,
             suppressed: 0,
+            held: None,
         }
     }
 
@@ -88,9 +101,15 @@ impl RateLimit {
         self.in_window
     }
 
-    /// Whether a line may be logged at `now`; `Some(n)` with the number of lines suppressed
-    /// since the last one that passed.
-    pub fn admit(&mut self, now: Instant) -> Option<u64> {
+    /// The line to log at `now`, if it passes: `line()` with the number of lines suppressed
+    /// since the last one that passed. A line that does not pass is held back (only the
+    /// latest is kept) for [`RateLimit::overdue`].
+    pub fn offer(
+        &mut self,
+        now: Instant,
+        level: Level,
+        line: impl FnOnce() -> String,
+    ) -> Option<(Level, String)> {
         match self.window_start {
             Some(t) if now.duration_since(t) < self.window => {}
             _ => {
@@ -100,10 +119,101 @@ impl RateLimit {
         }
         if self.in_window < self.burst {
             self.in_window += 1;
-            Some(std::mem::take(&mut self.suppressed))
+            // (A held line is superseded by this newer one; it is counted in the suffix.)
+            self.held = None;
+            Some((
+                level,
+                with_suppressed(line(), std::mem::take(&mut self.suppressed)),
+            ))
         } else {
             self.suppressed += 1;
+            self.held = Some((level, line()));
             None
+        }
+    }
+
+    /// The held-back line, once the window it was suppressed in has ended at `now`: the
+    /// latest suppressed line, saying how many it stands for. The next line opens a new
+    /// window.
+    pub fn overdue(&mut self, now: Instant) -> Option<(Level, String)> {
+        let ended = self
+            .window_start
+            .is_none_or(|t| now.duration_since(t) >= self.window);
+        if ended { self.flush() } else { None }
+    }
+
+    /// The held-back line now, window or not (on the way down).
+    pub fn flush(&mut self) -> Option<(Level, String)> {
+        let (level, text) = self.held.take()?;
+        let n = std::mem::take(&mut self.suppressed);
+        self.window_start = None;
+        self.in_window = 0;
+        Some((level, with_suppressed(text, n.saturating_sub(1))))
+    }
+}
+
+fn with_suppressed(line: String, suppressed: u64) -> String {
+    if suppressed > 0 {
+        format!("{line} ({suppressed} similar lines suppressed)")
+    } else {
+        line
+    }
+}
+
+/// A daemon's safety-event log: one [`RateLimit`] per kind of event, lines prefixed with the
+/// daemon's name. The supervisor writes out held-back lines ([`EventLog::catch_up`] every poll,
+/// [`EventLog::flush`] on the way down).
+#[derive(Debug, Clone)]
+pub struct EventLog {
+    who: &'static str,
+    limits: Vec<RateLimit>,
+}
+
+impl EventLog {
+    /// A log for `kinds` kinds of event of daemon `who`, each at most 5 lines per 10 s.
+    pub fn new(who: &'static str, kinds: usize) -> Self {
+        Self {
+            who,
+            limits: vec![RateLimit::new(5, Duration::from_secs(10)); kinds],
+        }
+    }
+
+    /// Logs `line()` as an event of kind `kind` (an index below `kinds`), if its limit lets
+    /// it pass.
+    pub fn log(&mut self, kind: usize, level: Level, line: impl FnOnce() -> String) {
+        if let Some(l) = self.limits[kind].offer(Instant::now(), level, line) {
+            self.write(l);
+        }
+    }
+
+    /// The limit of each kind (for tests: what it let through).
+    pub fn limits(&self) -> &[RateLimit] {
+        &self.limits
+    }
+
+    /// Logs the held-back lines whose window has ended.
+    pub fn catch_up(&mut self) {
+        let now = Instant::now();
+        for i in 0..self.limits.len() {
+            if let Some(l) = self.limits[i].overdue(now) {
+                self.write(l);
+            }
+        }
+    }
+
+    /// Logs every held-back line.
+    pub fn flush(&mut self) {
+        for i in 0..self.limits.len() {
+            if let Some(l) = self.limits[i].flush() {
+                self.write(l);
+            }
+        }
+    }
+
+    fn write(&self, (level, text): (Level, String)) {
+        match level {
+            Level::Info => tracing::info!("{}: {text}", self.who),
+            Level::Warn => tracing::warn!("{}: {text}", self.who),
         }
     }
 }
@@ -138,11 +248,12 @@ pub struct Supervisor {
 
 /// What the daemon's `watch` closure is asked each poll.
 pub trait Watch {
-    /// Looks for safety events since the last call and logs them (through `limit`, one per
-    /// event kind, which it owns).
+    /// Looks for safety events since the last call and logs them (through its [`EventLog`]).
     fn poll(&mut self);
     /// The `STATUS=` text: the loop's counters.
     fn status(&mut self) -> String;
+    /// The log `poll` writes to, whose held-back lines the supervisor writes out.
+    fn events(&mut self) -> &mut EventLog;
 }
 
 fn notify(states: &[sd_notify::NotifyState]) {
@@ -186,6 +297,7 @@ impl Supervisor {
                 let mut unhealthy_logged = false;
                 while !stopping.load(Ordering::Relaxed) {
                     watch.poll();
+                    watch.events().catch_up();
                     let now = Instant::now();
                     if !announced_ready && health.is_ready() {
                         announced_ready = true;
@@ -233,6 +345,7 @@ impl Supervisor {
                     std::thread::sleep(cfg.poll);
                 }
                 watch.poll();
+                watch.events().flush();
                 // systemd keeps the watchdog armed while a unit stops, and the loop makes no
                 // more progress: a teardown longer than WatchdogSec= (dropping locked memory and
                 // shared-memory services; over a second on an emulated CPU) ended a clean
@@ -287,15 +400,48 @@ mod tests {
     #[test]
     fn rate_limit_passes_a_burst_per_window_and_counts_the_rest() {
         let t0 = Instant::now();
-        let mut r = RateLimit::new(2, Duration::from_secs(10));
-        assert_eq!(r.admit(t0), Some(0));
-        assert_eq!(r.admit(t0), Some(0));
-        assert_eq!(r.admit(t0 + Duration::from_secs(1)), None);
-        assert_eq!(r.admit(t0 + Duration::from_secs(2)), None);
+        let s = Duration::from_secs;
+        let mut r = RateLimit::new(2, s(10));
+        let line = |n: u32| move || format!("trip {n}");
+        assert_eq!(r.offer(t0, Level::Warn, line(1)).unwrap().1, "trip 1");
+        assert_eq!(r.offer(t0, Level::Warn, line(2)).unwrap().1, "trip 2");
+        assert_eq!(r.offer(t0 + s(1), Level::Warn, line(3)), None);
+        assert_eq!(r.offer(t0 + s(2), Level::Warn, line(4)), None);
+        assert_eq!(r.overdue(t0 + s(9)), None, "the window has not ended");
         assert_eq!(
-            r.admit(t0 + Duration::from_secs(11)),
-            Some(2),
+            r.offer(t0 + s(11), Level::Warn, line(5)).unwrap().1,
+            "trip 5 (2 similar lines suppressed)",
             "a new window passes again and says how many were dropped"
         );
+        assert_eq!(r.overdue(t0 + s(30)), None, "nothing was held back");
+    }
+
+    #[test]
+    fn a_suppressed_line_is_written_when_its_window_ends_even_if_nothing_follows() {
+        let t0 = Instant::now();
+        let s = Duration::from_secs;
+        let mut r = RateLimit::new(1, s(10));
+        assert!(r.offer(t0, Level::Warn, || "trip 1".into()).is_some());
+        assert_eq!(r.offer(t0 + s(1), Level::Info, || "back".into()), None);
+        assert_eq!(r.offer(t0 + s(2), Level::Warn, || "trip 2".into()), None);
+        assert_eq!(r.overdue(t0 + s(5)), None);
+        assert_eq!(
+            r.overdue(t0 + s(10)),
+            Some((Level::Warn, "trip 2 (1 similar lines suppressed)".into())),
+            "the latest held line, standing for both"
+        );
+        assert_eq!(r.overdue(t0 + s(20)), None, "written once");
+        assert!(
+            r.offer(t0 + s(11), Level::Warn, || "trip 3".into())
+                .is_some(),
+            "the next line opens a window of its own"
+        );
+        assert_eq!(r.offer(t0 + s(12), Level::Warn, || "trip 4".into()), None);
+        assert_eq!(
+            r.flush(),
+            Some((Level::Warn, "trip 4".into())),
+            "on the way down the held line goes out before its window ends"
+        );
+        assert_eq!(r.flush(), None);
     }
 }

@@ -126,6 +126,12 @@ fn trip_number(text: &str) -> Option<u64> {
     n.split(')').next()?.parse().ok()
 }
 
+/// The process id of a `keel-hal[PID]:` journal line.
+fn hal_pid(text: &str) -> Option<u32> {
+    let n = text.split(" keel-hal[").nth(1)?;
+    n.split(']').next()?.parse().ok()
+}
+
 fn is_root() -> bool {
     use std::os::unix::fs::MetadataExt;
     std::fs::metadata("/proc/self").map(|m| m.uid()).ok() == Some(0)
@@ -423,10 +429,19 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
             .find(|v| t(v) > kill[0] + 0.2)
             .unwrap_or_else(|| panic!("{name}: no sample after the kill"));
         let trip = first["hal"]["watchdog_trips"].as_u64().unwrap();
-        let w = facts.times(&format!("window_{name}"));
+        // The hal that saw the kill: the last one to log before it. Its trip counter is its
+        // own, so its lines after the kill are looked at up to its end, which may be past the
+        // observation window (the held-back line of a rate-limit window that ends later, or
+        // the one written on the way down).
+        let hal = lines
+            .iter()
+            .rev()
+            .filter(|l| l.t_s < kill[0])
+            .find_map(|l| hal_pid(&l.text))
+            .unwrap_or_else(|| panic!("{name}: no hal logged before the kill ({o})"));
         let numbers: Vec<u64> = lines
             .iter()
-            .filter(|l| l.t_s >= w[0] && l.t_s <= w[1] && l.text.contains(what))
+            .filter(|l| l.t_s >= kill[0] && hal_pid(&l.text) == Some(hal) && l.text.contains(what))
             .filter_map(|l| trip_number(&l.text))
             .collect();
         assert!(

@@ -606,11 +606,17 @@ impl<B: CanBus> Hal<B> {
         }
         let mut lost = false;
         for i in 0..n {
-            let sup = &self.supervisors[i];
+            let sup = &mut self.supervisors[i];
             if sup.disobeying() {
                 self.joint_flags[i] |= joint_flags::DISOBEYING;
             }
-            let gave_up = sup.given_up() || sup.implausible_run() >= self.watchdog_ticks;
+            // `watchdog_ticks` refused replies in a row: given up for good (until the hal
+            // restarts), as a driver that ignored its re-entries is, so that an intermittent
+            // encoder cannot toggle the robot between damping and stiff commands.
+            if sup.implausible_run() >= self.watchdog_ticks {
+                sup.give_up();
+            }
+            let gave_up = sup.given_up();
             if gave_up {
                 self.cycle_flags |= hal_flags::DRIVER_FAULT;
             }
@@ -1177,7 +1183,7 @@ mod tests {
     }
 
     #[test]
-    fn with_refuse_a_stray_set_zero_is_never_fed_and_the_joint_is_given_up() {
+    fn with_refuse_a_stray_set_zero_is_never_fed_and_the_joint_is_given_up_for_good() {
         let r = RobotConfig::reference();
         let knee = r.joints.iter().position(|j| j.name == "left_knee").unwrap();
         let cfg = HalConfig {
@@ -1211,6 +1217,33 @@ mod tests {
                 for j in 0..r.joints.len() {
                     assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
                 }
+            }
+        }
+        // The knee reads as before the new zero again (its shaft moved by the offset): the
+        // replies are plausible and fed, but the hal does not take the joint back. A latched
+        // fault: only a restart of the hal clears it.
+        let d = driver(&mut h, &r, "left_knee");
+        let shaft = d.shaft();
+        d.set_shaft(JointReading {
+            position_rad: 2.0 * shaft.position_rad,
+            ..shaft
+        });
+        for k in 0..3 * ticks {
+            let s = *h.cycle(Some(&command(&r, 100 + k, 10.0)), soon());
+            assert_eq!(s.joints[knee].status(), JointStatus::Fresh, "cycle {k}");
+            assert_eq!(
+                s.joints[knee].flags & joint_flags::IMPLAUSIBLE,
+                0,
+                "cycle {k}"
+            );
+            assert!(
+                (s.joints[knee].position_rad - before).abs() < 1e-3,
+                "cycle {k}"
+            );
+            assert_ne!(s.hal_flags & hal_flags::DRIVER_FAULT, 0, "cycle {k}");
+            assert_eq!(s.counters.driver_faults, 1, "one fault, held");
+            for j in 0..r.joints.len() {
+                assert_eq!(decode_last(&mut h, &r, j).kp_nm_per_rad, 0.0, "joint {j}");
             }
         }
     }

@@ -208,7 +208,7 @@ impl HalWatch {
                     .join(", ")
             };
             self.log(Kind::DriverFault, || {
-                format!("gave up on a driver (disobeying or implausible replies), damping every joint: {who}")
+                format!("gave up on a driver (disobeying or implausible replies), damping every joint until the hal restarts: {who}")
             });
         }
         if c.foreign_commands > p.foreign_commands

@@ -252,6 +252,12 @@ impl Supervisor {
         self.disobeying_cycles = 0;
     }
 
+    /// Gives up on this joint for good (until the hal restarts): its replies were refused too
+    /// long. allocates: no, blocks: no.
+    pub fn give_up(&mut self) {
+        self.given_up = true;
+    }
+
     /// Whether the hal gave up on this joint.
     pub fn given_up(&self) -> bool {
         self.given_up

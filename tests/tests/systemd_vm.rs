@@ -126,10 +126,26 @@ fn trip_number(text: &str) -> Option<u64> {
     n.split(')').next()?.parse().ok()
 }
 
-/// The process id of a `keel-hal[PID]:` journal line.
-fn hal_pid(text: &str) -> Option<u32> {
-    let n = text.split(" keel-hal[").nth(1)?;
+/// The process id of a `DAEMON[PID]:` journal line (`daemon`: `keel-hal`, `keel-controller`).
+fn pid_of(daemon: &str, text: &str) -> Option<u32> {
+    let n = text.split(&format!(" {daemon}[")).nth(1)?;
     n.split(']').next()?.parse().ok()
+}
+
+/// The lines `daemon` logged from `t_s` on, by the process of it that logged last before
+/// `t_s` (the one that saw a kill at `t_s`), up to that process's end: a rate-limited line
+/// may come out after the observation window (the one the limit held back, written when its
+/// window ends or on the way down).
+fn lines_of_process<'a>(lines: &'a [Line], daemon: &str, t_s: f64) -> Vec<&'a Line> {
+    let pid = lines
+        .iter()
+        .rev()
+        .filter(|l| l.t_s < t_s)
+        .find_map(|l| pid_of(daemon, &l.text));
+    lines
+        .iter()
+        .filter(|l| l.t_s >= t_s && pid.is_some() && pid_of(daemon, &l.text) == pid)
+        .collect()
 }
 
 fn is_root() -> bool {
@@ -429,19 +445,10 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
             .find(|v| t(v) > kill[0] + 0.2)
             .unwrap_or_else(|| panic!("{name}: no sample after the kill"));
         let trip = first["hal"]["watchdog_trips"].as_u64().unwrap();
-        // The hal that saw the kill: the last one to log before it. Its trip counter is its
-        // own, so its lines after the kill are looked at up to its end, which may be past the
-        // observation window (the held-back line of a rate-limit window that ends later, or
-        // the one written on the way down).
-        let hal = lines
-            .iter()
-            .rev()
-            .filter(|l| l.t_s < kill[0])
-            .find_map(|l| hal_pid(&l.text))
-            .unwrap_or_else(|| panic!("{name}: no hal logged before the kill ({o})"));
-        let numbers: Vec<u64> = lines
-            .iter()
-            .filter(|l| l.t_s >= kill[0] && hal_pid(&l.text) == Some(hal) && l.text.contains(what))
+        // The hal that saw the kill (its trip counter is its own), up to its end.
+        let numbers: Vec<u64> = lines_of_process(&lines, "keel-hal", kill[0])
+            .into_iter()
+            .filter(|l| l.text.contains(what))
             .filter_map(|l| trip_number(&l.text))
             .collect();
         assert!(
@@ -494,7 +501,13 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
         h9[1],
     );
     logged("h9", "the hal is lost", h9[1]);
-    logged("h9", "a hal answers again", f64::INFINITY);
+    assert!(
+        lines_of_process(&lines, "keel-controller", h9[0])
+            .iter()
+            // (Not "… until a hal answers again", the line of the loss.)
+            .any(|l| l.text.contains("controller: a hal answers again")),
+        "h9: the controller never logged the new hal ({o})"
+    );
     let s = stat(&out.join("stat-h9.jsonl"));
     let end = s.last().cloned().unwrap_or_default();
     assert!(
@@ -518,7 +531,12 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
             &ch,
             "no fresh command, holding the last measured pose",
         );
-        logged("ch", "commands arrive again", f64::INFINITY);
+        assert!(
+            lines_of_process(&lines, "keel-hal", ch[0])
+                .iter()
+                .any(|l| l.text.contains("commands arrive again")),
+            "ch: the hal never logged commands arriving again ({o})"
+        );
     } else {
         not_judged.push("ch: no commands at the kill (the robot lay down), so no hold");
     }

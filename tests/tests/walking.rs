@@ -40,14 +40,15 @@ fn walks_10_m_straight_with_the_preview_planner() {
 #[test]
 fn walks_10_m_straight_with_the_walking_mpc() {
     let r = walks_10_m(&["--set", "controller.walking.planner=mpc"]);
-    // The MPC thread planned the walk: 100 solves a second, under 1 % of them failed (measured:
-    // 7 of 3 200), and the tick tracked the walking plans on all but a few tens of
-    // its 27 000 walking ticks (it falls back to the capture-point law for the first 10 ms of a
-    // walk and after a failed solve; measured: 53).
+    // The MPC thread planned the walk: 100 solves a second, at most 0.1 % of them failed
+    // (measured at 8ce197f: 0 of 3 200; lockstep, so the same on any machine), and the tick
+    // tracked the walking plans on all but a few of its 27 000 walking ticks (it falls back to
+    // the capture-point law for the first 10 ms of a walk and after a failed solve; measured:
+    // 3).
     let solves = r.f64("mpc_solves");
     assert!(solves > 3_000.0, "{}", r.report);
-    assert!(r.f64("mpc_failures") < 0.01 * solves, "{}", r.report);
-    assert!(r.f64("mpc_fallback_ticks") < 270.0, "{}", r.report);
+    assert!(r.f64("mpc_failures") <= 0.001 * solves, "{}", r.report);
+    assert!(r.f64("mpc_fallback_ticks") < 30.0, "{}", r.report);
 }
 
 /// The 10 m walk with `extra` options, checked; returns the run.

@@ -255,7 +255,8 @@ impl<T: Pod> ShmRing<T> {
     /// mode 0640: this user writes, its group may read through a [`RingView`]); an existing one
     /// is used only when this user owns it, nobody else may write it, and it has the ring's
     /// full size (a file pre-created by another user, or cut short, is refused, so it can
-    /// neither feed a daemon samples nor crash it by being truncated).
+    /// neither feed a daemon samples nor crash it by being truncated). Either way the file is
+    /// left at mode 0640 exactly (not the umask's, nor an older version's 0600).
     pub fn open(instance: &str, name: &str, capacity: usize) -> Result<Self, RingError> {
         let file = RingFile::of::<T>(instance, name, capacity)?;
         let err = |reason: String| file.err(reason);
@@ -304,6 +305,13 @@ impl<T: Pod> ShmRing<T> {
                 libc::close(fd);
                 libc::unlink(cpath.as_ptr());
                 return Err(err(format!("ftruncate: {e}")));
+            }
+            // Exactly 0640, whatever the umask took from a new file (a user's umask 077 would
+            // hide it from the group) and whatever an older Keel left on an existing one (0600).
+            if st.st_mode & 0o777 != 0o640 && libc::fchmod(fd, 0o640) != 0 {
+                let e = std::io::Error::last_os_error();
+                libc::close(fd);
+                return Err(err(format!("fchmod 0640: {e}")));
             }
             let base =
                 map_and_close(fd, len_bytes, libc::PROT_READ | libc::PROT_WRITE).map_err(err)?;
@@ -676,10 +684,9 @@ mod tests {
             .unwrap()
             .permissions()
             .mode();
-        // Created for the owner to read and write and (umask permitting) its group to read;
-        // nobody else, and nobody but the owner writes.
-        assert_eq!(mode & 0o600, 0o600, "mode {mode:o}");
-        assert_eq!(mode & 0o137, 0, "mode {mode:o}");
+        // Created for the owner to read and write and its group to read, whatever the umask;
+        // nobody else.
+        assert_eq!(mode & 0o777, 0o640, "mode {mode:o}");
         w.push(&s(1));
         let mut v = RingView::<S>::open(&i, &n, 8).unwrap();
         assert_eq!(v.pop(), Pop::Empty);
@@ -693,6 +700,28 @@ mod tests {
             .unwrap();
         let e = RingView::<S>::open(&i, &n, 8).err().unwrap();
         assert!(e.reason.contains("writable by others"), "{e}");
+        remove_rings(&i);
+    }
+
+    #[test]
+    fn an_own_ring_left_private_or_world_readable_is_reopened_at_0640() {
+        use std::os::unix::fs::PermissionsExt;
+        let (i, n) = name("mode");
+        let path = ring_path(&i, &n);
+        let mut r = ShmRing::<S>::open(&i, &n, 8).unwrap().into_reader();
+        let mode = || std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+        // 0600: what an older Keel made; 0644: readable by everyone.
+        for (k, old) in [0o600, 0o644].into_iter().enumerate() {
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(old)).unwrap();
+            let again = ShmRing::<S>::open(&i, &n, 8).unwrap();
+            assert_eq!(mode(), 0o640, "from {old:o}");
+            again.push(&s(k as u64));
+            assert_eq!(
+                r.pop(),
+                Pop::Sample(s(k as u64)),
+                "the same ring, not a new one"
+            );
+        }
         remove_rings(&i);
     }
 

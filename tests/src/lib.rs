@@ -113,13 +113,29 @@ extern "C" fn remove_test_instances() {
 }
 
 /// Removes what a run of `instance` leaves in `/dev/shm` (rings, iceoryx2 segments and its
-/// node counter) and its iceoryx2 service files in `/tmp/iceoryx2/services`.
+/// node counter), its iceoryx2 service files in `/tmp/iceoryx2/services`, and the node records
+/// of its processes in `/tmp/iceoryx2/nodes` (a node's monitor files, and the directory of a
+/// node's tags when every tag in it is this instance's). Call it once the instance's processes
+/// are gone.
 pub fn remove_instance_files(instance: &str) {
     let prefix = format!("keel_{instance}_");
-    for dir in ["/dev/shm", "/tmp/iceoryx2/services"] {
+    let ours = |e: &std::fs::DirEntry| e.file_name().to_string_lossy().starts_with(&prefix);
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
         for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
+            if ours(&e) {
                 let _ = std::fs::remove_file(e.path());
+            } else if dir.ends_with("nodes") && e.path().is_dir() {
+                let tags: Vec<_> = std::fs::read_dir(e.path())
+                    .into_iter()
+                    .flatten()
+                    .flatten()
+                    .collect();
+                if !tags.is_empty() && tags.iter().all(&ours) {
+                    for t in &tags {
+                        let _ = std::fs::remove_file(t.path());
+                    }
+                    let _ = std::fs::remove_dir(e.path());
+                }
             }
         }
     }

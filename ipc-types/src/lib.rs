@@ -192,12 +192,15 @@ pub struct HalCounters {
     /// Joint-cycles a joint was measured beyond its position limits (and damped).
     pub beyond_limits: u64,
     /// Replies judged implausible: a position outside the limits' margin or a jump the motor
-    /// cannot make in the time since the last reply (counted, still passed on), a torque beyond
-    /// the motor's range (dropped).
+    /// cannot make in the time since the last reply (counted; passed on with `[hal]
+    /// implausible_positions = "report"`, dropped with `"refuse"`), a torque beyond the motor's
+    /// range (dropped).
     pub implausible_replies: u64,
     /// "Enter motor mode" re-sent to a driver that stopped following its commands.
     pub motor_mode_reentries: u64,
-    /// Joints given up on: a driver that kept disobeying, or kept sending implausible replies.
+    /// Times the hal gave up on drivers (one that kept disobeying, or kept sending replies it
+    /// refused): counted when [`hal_flags::DRIVER_FAULT`] rises, which it does once per hal
+    /// run, since the fault stays until the hal restarts.
     pub driver_faults: u64,
     /// Command samples for another robot description (their fingerprint differs): dropped.
     pub foreign_commands: u64,
@@ -224,8 +227,10 @@ pub mod hal_flags {
     pub const BEYOND_LIMITS: u32 = 64;
     /// A joint's reply was implausible this cycle (see [`super::HalCounters::implausible_replies`]).
     pub const IMPLAUSIBLE: u32 = 128;
-    /// A driver stopped following its commands, or kept replying with torques no motor makes:
-    /// the hal gave up on it and damps every joint (the hal's log names the joint).
+    /// A driver stopped following its commands, or kept sending replies the hal refuses
+    /// (torques no motor makes; with `implausible_positions = "refuse"`, implausible
+    /// positions), `watchdog_ticks` in a row: the hal gave up on it and damps every joint until
+    /// the hal restarts (the hal's log names the joint).
     pub const DRIVER_FAULT: u32 = 256;
     /// The last command sample was for another robot description: dropped.
     pub const FOREIGN_COMMAND: u32 = 512;

@@ -72,7 +72,8 @@ pub enum Level {
 
 /// Each event kind at most `burst` times per `window`. A suppressed line is not lost: the
 /// latest one is held back, and when its window ends (or the daemon stops) it is logged with
-/// the number of lines it stands for, so the journal's last word on every kind is the truth.
+/// the number of earlier ones suppressed besides it, so the journal's last word on every kind
+/// is the truth.
 #[derive(Debug, Clone)]
 pub struct RateLimit {
     burst: u32,

@@ -437,8 +437,9 @@ fn units_under_systemd_start_on_ready_restart_after_kills_and_log_each_event() {
     };
     // The hal's watchdog trip that the kill caused (its number: the trip counter of the first
     // sample in the gap) is in the journal: on a line of its own, or, when trips before it used
-    // up the rate limit, in the line the limit held back and wrote when its window ended (the
-    // latest trip, "(N similar lines suppressed)"), or in a later trip's line.
+    // up the rate limit, in the line the limit held back and wrote when its window ended or
+    // the hal stopped (the latest trip, "(held back … by the rate limit …)"), or in a later
+    // trip's line.
     let trip_logged = |name: &str, s: &[Value], kill: &[f64], what: &str| {
         let first = s
             .iter()

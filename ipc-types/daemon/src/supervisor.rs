@@ -72,8 +72,8 @@ pub enum Level {
 
 /// Each event kind at most `burst` times per `window`. A suppressed line is not lost: the
 /// latest one is held back, and when its window ends (or the daemon stops) it is logged with
-/// the number of earlier ones suppressed besides it, so the journal's last word on every kind
-/// is the truth.
+/// how long ago it happened and how many were suppressed before it, so the journal's last word
+/// on every kind is the truth.
 #[derive(Debug, Clone)]
 pub struct RateLimit {
     burst: u32,
@@ -81,7 +81,7 @@ pub struct RateLimit {
     window_start: Option<Instant>,
     in_window: u32,
     suppressed: u64,
-    held: Option<(Level, String)>,
+    held: Option<Held>,
 }
 
 impl RateLimit {
@@ -128,29 +128,53 @@ impl RateLimit {
             ))
         } else {
             self.suppressed += 1;
-            self.held = Some((level, line()));
+            self.held = Some(Held {
+                level,
+                text: line(),
+                at: now,
+            });
             None
         }
     }
 
-    /// The held-back line, once the window it was suppressed in has ended at `now`: the
-    /// latest suppressed line, saying how many it stands for. The next line opens a new
-    /// window.
-    pub fn overdue(&mut self, now: Instant) -> Option<(Level, String)> {
+    /// The held-back line, once the window it was suppressed in has ended at `now` (see
+    /// [`RateLimit::flush`]). The next line opens a new window.
+    pub fn overdue(&mut self, now: Instant) -> Option<Held> {
         let ended = self
             .window_start
             .is_none_or(|t| now.duration_since(t) >= self.window);
-        if ended { self.flush() } else { None }
+        if ended { self.flush(now) } else { None }
     }
 
-    /// The held-back line now, window or not (on the way down).
-    pub fn flush(&mut self) -> Option<(Level, String)> {
-        let (level, text) = self.held.take()?;
-        let n = std::mem::take(&mut self.suppressed);
+    /// The held-back line at `now`, window or not (on the way down): the latest suppressed
+    /// line, saying how long ago it happened and how many were suppressed before it.
+    pub fn flush(&mut self, now: Instant) -> Option<Held> {
+        let mut held = self.held.take()?;
+        let before = std::mem::take(&mut self.suppressed).saturating_sub(1);
         self.window_start = None;
         self.in_window = 0;
-        Some((level, with_suppressed(text, n.saturating_sub(1))))
+        let ago = now.saturating_duration_since(held.at).as_secs_f64();
+        held.text = if before > 0 {
+            format!(
+                "{} (held back {ago:.1} s by the rate limit; {before} similar lines suppressed before it)",
+                held.text
+            )
+        } else {
+            format!("{} (held back {ago:.1} s by the rate limit)", held.text)
+        };
+        Some(held)
     }
+}
+
+/// A line the rate limit held back.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Held {
+    /// Its level.
+    pub level: Level,
+    /// Its text (by [`RateLimit::flush`]: with when it happened).
+    pub text: String,
+    /// When it happened.
+    pub at: Instant,
 }
 
 fn with_suppressed(line: String, suppressed: u64) -> String {
@@ -192,23 +216,30 @@ impl EventLog {
         &self.limits
     }
 
-    /// Logs the held-back lines whose window has ended.
+    /// Logs the held-back lines whose window has ended, oldest first.
     pub fn catch_up(&mut self) {
-        let now = Instant::now();
-        for i in 0..self.limits.len() {
-            if let Some(l) = self.limits[i].overdue(now) {
-                self.write(l);
-            }
+        for h in self.held(Instant::now(), false) {
+            self.write((h.level, h.text));
         }
     }
 
-    /// Logs every held-back line.
+    /// Logs every held-back line, oldest first.
     pub fn flush(&mut self) {
-        for i in 0..self.limits.len() {
-            if let Some(l) = self.limits[i].flush() {
-                self.write(l);
-            }
+        for h in self.held(Instant::now(), true) {
+            self.write((h.level, h.text));
         }
+    }
+
+    /// The held-back lines due at `now` (`all`: window or not), in the order they happened:
+    /// "not answering" held back, then "answering again", is not written the other way round.
+    fn held(&mut self, now: Instant, all: bool) -> Vec<Held> {
+        let mut due: Vec<Held> = self
+            .limits
+            .iter_mut()
+            .filter_map(|l| if all { l.flush(now) } else { l.overdue(now) })
+            .collect();
+        due.sort_by_key(|h| h.at);
+        due
     }
 
     fn write(&self, (level, text): (Level, String)) {
@@ -418,6 +449,34 @@ mod tests {
     }
 
     #[test]
+    fn held_lines_of_several_kinds_come_out_in_the_order_they_happened() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        let mut log = EventLog::new("test", 2);
+        let (silent, back) = (0, 1);
+        // Each kind used up its five lines early on.
+        for k in 0..5 {
+            let _ = log.limits[silent].offer(t0 + ms(k), Level::Warn, || "silent".into());
+            let _ = log.limits[back].offer(t0 + ms(k), Level::Info, || "back".into());
+        }
+        // Then: silent (held), back (held), silent again (held, the latest of its kind).
+        let _ = log.limits[silent].offer(t0 + ms(1000), Level::Warn, || "silent A".into());
+        let _ = log.limits[back].offer(t0 + ms(2000), Level::Info, || "back B".into());
+        let _ = log.limits[silent].offer(t0 + ms(3000), Level::Warn, || "silent C".into());
+        assert!(log.held(t0 + ms(9000), false).is_empty(), "the windows run");
+        let order: Vec<(Level, Instant)> = log
+            .held(t0 + ms(10_000), false)
+            .into_iter()
+            .map(|h| (h.level, h.at))
+            .collect();
+        assert_eq!(
+            order,
+            [(Level::Info, t0 + ms(2000)), (Level::Warn, t0 + ms(3000))],
+            "back B, then silent C: the joint's last word is that it is silent"
+        );
+    }
+
+    #[test]
     fn a_suppressed_line_is_written_when_its_window_ends_even_if_nothing_follows() {
         let t0 = Instant::now();
         let s = Duration::from_secs;
@@ -428,8 +487,13 @@ mod tests {
         assert_eq!(r.overdue(t0 + s(5)), None);
         assert_eq!(
             r.overdue(t0 + s(10)),
-            Some((Level::Warn, "trip 2 (1 similar lines suppressed)".into())),
-            "the latest held line, standing for both"
+            Some(Held {
+                level: Level::Warn,
+                text: "trip 2 (held back 8.0 s by the rate limit; 1 similar lines suppressed before it)"
+                    .into(),
+                at: t0 + s(2),
+            }),
+            "the latest held line, with when it happened and what it stands for"
         );
         assert_eq!(r.overdue(t0 + s(20)), None, "written once");
         assert!(
@@ -439,10 +503,10 @@ mod tests {
         );
         assert_eq!(r.offer(t0 + s(12), Level::Warn, || "trip 4".into()), None);
         assert_eq!(
-            r.flush(),
-            Some((Level::Warn, "trip 4".into())),
+            r.flush(t0 + s(13)).map(|h| h.text),
+            Some("trip 4 (held back 1.0 s by the rate limit)".into()),
             "on the way down the held line goes out before its window ends"
         );
-        assert_eq!(r.flush(), None);
+        assert_eq!(r.flush(t0 + s(14)), None);
     }
 }

@@ -317,12 +317,14 @@ mod tests {
         b2.header.seq = 3;
         w.compare(&b, &b2);
         let b = b2;
-        let admitted: Vec<u32> = w
-            .events
-            .limits()
-            .iter()
-            .map(|l| l.lines_in_window())
-            .collect();
+        let lines = |w: &HalWatch| -> Vec<u32> {
+            w.events
+                .limits()
+                .iter()
+                .map(|l| l.lines_in_window())
+                .collect()
+        };
+        let admitted = lines(&w);
         assert_eq!(admitted[Kind::Watchdog as usize], 1);
         assert_eq!(admitted[Kind::Silent as usize], 1);
         assert_eq!(admitted[Kind::Resumed as usize], 0);
@@ -330,12 +332,6 @@ mod tests {
         let mut c = b;
         c.header.seq = 4;
         w.compare(&b, &c);
-        let again: Vec<u32> = w
-            .events
-            .limits()
-            .iter()
-            .map(|l| l.lines_in_window())
-            .collect();
-        assert_eq!(admitted, again);
+        assert_eq!(admitted, lines(&w));
     }
 }

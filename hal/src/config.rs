@@ -44,8 +44,8 @@ pub struct HalConfig {
     /// more than 0.5 rad, or a jump no motor makes): `report` (default) counts, flags and logs
     /// it but still passes it on; `refuse` never passes it on (the joint goes stale, and after
     /// `watchdog_ticks` such replies in a row the hal gives up on the joint: every joint
-    /// damped until the hal restarts). `refuse` is right for a robot whose legs move only as their motors drive them;
-    /// the simulated plant's do not (docs/safety.md).
+    /// damped until the hal restarts). `refuse` is right for a robot whose legs move only as
+    /// their motors drive them; the simulated plant's do not (docs/safety.md).
     pub implausible_positions: ImplausiblePositions,
     /// Real-time settings of the cycle thread.
     pub realtime: RealtimeConfig,

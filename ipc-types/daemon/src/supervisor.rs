@@ -218,14 +218,16 @@ impl EventLog {
 
     /// Logs the held-back lines whose window has ended, oldest first.
     pub fn catch_up(&mut self) {
-        for h in self.held(Instant::now(), false) {
-            self.write((h.level, h.text));
-        }
+        self.write_held(false);
     }
 
     /// Logs every held-back line, oldest first.
     pub fn flush(&mut self) {
-        for h in self.held(Instant::now(), true) {
+        self.write_held(true);
+    }
+
+    fn write_held(&mut self, all: bool) {
+        for h in self.held(Instant::now(), all) {
             self.write((h.level, h.text));
         }
     }
